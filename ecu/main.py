@@ -44,10 +44,10 @@ class EcuProcess(RigProcess):
         super().__init__(cfg)
         sc = self.scenario
         imps = self.impairments()
-        self.can = CanLinkEnd.open(cfg.can, "ECU", self.sent, self.record, imps)
+        self.can = CanLinkEnd.open(cfg.can, "ECU", self.sent, self.record, imps, repeat=self.rate_scale)
         self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("ecu"), cfg.udp_address("world")),
                               sends=[udp_codec.EgoState.NAME], receives=[udp_codec.ObjectList.NAME],
-                              sent=self.sent, record=self.record, impairments=imps)
+                              sent=self.sent, record=self.record, impairments=imps, repeat=self.rate_scale)
         self.udp.on_message = self._on_datagram
         self.readers = [self.can, self.udp]
         self.route = Route(sc.ego.route_m, sc.ego.speed_mps)

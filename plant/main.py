@@ -40,7 +40,8 @@ class PlantProcess(RigProcess):
     def __init__(self, cfg: RunConfig) -> None:
         super().__init__(cfg)
         sc = self.scenario
-        self.can = CanLinkEnd.open(cfg.can, "PLANT", self.sent, self.record, self.impairments())
+        self.can = CanLinkEnd.open(cfg.can, "PLANT", self.sent, self.record, self.impairments(),
+                                   repeat=self.rate_scale)
         self.readers = [self.can]
         start = sc.ego.start
         self.fmu = VehicleFmu(Path(cfg.fmu_path), dt_s=cfg.dt_s, x0_m=start.x_m, y0_m=start.y_m,

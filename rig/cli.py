@@ -17,7 +17,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
                          can_interface=args.can_interface, can_channel=args.can_channel,
                          can_host=args.can_host, can_port=args.can_port, seed=args.seed,
                          progress=not args.quiet, lateral=args.lateral,
-                         impairment=impairment_from_args(args))
+                         impairment=impairment_from_args(args), rate_scale=args.rate_scale)
         return up(opts)
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
@@ -25,6 +25,16 @@ def _cmd_up(args: argparse.Namespace) -> int:
     except (RigError, ValueError) as exc:
         print(f"rig: {exc}", file=sys.stderr)
         return EXIT_ERROR
+
+
+def _rate_scale(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 100:
+        raise argparse.ArgumentTypeError(f"--rate-scale takes a whole number from 1 to 100, got {text!r}")
+    return n
 
 
 def impairment_from_args(args: argparse.Namespace) -> dict:
@@ -96,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     u.add_argument("--lateral", default=None, help="lateral controller (overrides the scenario's ecu.lateral)")
     u.add_argument("--quiet", action="store_true", help="no progress line")
+    u.add_argument("--rate-scale", type=_rate_scale, default=1, metavar="N",
+                   help="load test: send every periodic CAN frame and datagram N times per cycle (1-100)")
     _add_impairment_options(u)
     u.set_defaults(func=_cmd_up)
     w = sub.add_parser("sweep", help="a grid of rig up runs in parallel, with CSV, JSON, plots and a table")

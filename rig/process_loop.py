@@ -225,6 +225,11 @@ class RigProcess:
             if pump is not None:
                 pump(t_ns)
 
+    @property
+    def rate_scale(self) -> int:
+        """``--rate-scale N``: each periodic message goes on the wire N times per cycle (load tests)."""
+        return int(self.cfg.options.get("rate_scale", 1))
+
     def impairments(self) -> dict:
         """This process's sending links' impairments, from the run's ``--delay/--loss/...`` options."""
         from transport.links import build_impairments

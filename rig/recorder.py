@@ -3,9 +3,10 @@
 Records arrive over Zenoh in batches from every process (``rig/<run>/rec/<proc>``): each CAN frame
 and UDP datagram a process sent, in decoded form, plus telemetry and events. They go into MCAP
 channels with JSON Schemas that Foxglove opens, and the CAN frames also into a candump ``can.log``.
-Chunks are small (4 KiB, uncompressed) and every completed chunk goes to the kernel at once, so a
-recorder killed mid-run leaves a file whose records a non-seeking reader recovers up to the last
-unfinished chunk (a few dozen records).
+Chunks are small (at most 4 KiB, uncompressed) and every batch closes its chunk and goes to the
+kernel at once, so a recorder killed mid-run leaves a file from which a non-seeking reader
+recovers every record of every batch it had finished (``recover_messages``); ``recorder.progress``
+holds that count, and the summary compares the two after a crash.
 
 At the end the supervisor sends ``finish`` with the number of records each process says it
 published; the recorder drains until it holds all of them (or a timeout says how many are
@@ -36,6 +37,11 @@ log = logging.getLogger("recorder")
 
 CHUNK_BYTES = 4 * 1024
 FINISH_TIMEOUT_S = 10.0
+# recorder.progress: the number of records handed to the MCAP writer so far (little-endian
+# uint64 at offset 0, rewritten after every batch). It survives a kill -9 in the page cache, so
+# after a crash the recovered count can be compared with what had been written.
+PROGRESS_FILE = "recorder.progress"
+_PROGRESS = struct.Struct("<Q")
 
 
 class McapRecorder:
@@ -52,6 +58,9 @@ class McapRecorder:
         self.per_source: Counter = Counter()
         self.bad_batches = 0
         self._candump = can.CanutilsLogWriter(run_dir / "can.log", channel=can_channel)
+        self.records_written = 0
+        self._progress_fd = os.open(run_dir / PROGRESS_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.pwrite(self._progress_fd, _PROGRESS.pack(0), 0)
         self._closed = False
 
     def _channel(self, topic: str) -> int:
@@ -81,9 +90,12 @@ class McapRecorder:
             if topic.startswith("/can/"):
                 self._candump_frame(t_ns, data)
         self.per_source[source] += len(records)
-        # completed chunks and candump lines to the kernel now: a kill -9 then loses only the open chunk
-        self._f.flush()
+        self.records_written += len(records)
+        # Each batch closes its chunk and goes to the kernel now, so a kill -9 loses nothing that
+        # was counted as written (a batch is one process's records of one tick).
+        self._w.flush()
         self._candump.file.flush()
+        os.pwrite(self._progress_fd, _PROGRESS.pack(self.records_written), 0)
 
     def _candump_frame(self, t_ns: int, data: bytes) -> None:
         frame = json.loads(data)
@@ -97,6 +109,26 @@ class McapRecorder:
             self._w.finish()
             self._f.close()
             self._candump.stop()
+            os.close(self._progress_fd)
+
+
+def records_written(run_dir: Path) -> int | None:
+    """How many records the recorder had handed to the MCAP writer (``recorder.progress``), or
+    None when the file is missing or damaged."""
+    try:
+        data = (Path(run_dir) / PROGRESS_FILE).read_bytes()
+    except OSError:
+        return None
+    return _PROGRESS.unpack(data)[0] if len(data) == _PROGRESS.size else None
+
+
+def recovery_report(run_dir: Path) -> dict:
+    """What a stream reader gets back from an unfinished ``run.mcap``, against what was written:
+    {"complete", "written", "recovered", "recovered_pct"} (``written`` None if unknown)."""
+    recovered, complete = recover_messages(Path(run_dir) / "run.mcap")
+    written = records_written(run_dir)
+    pct = round(100.0 * len(recovered) / written, 2) if written else None
+    return {"complete": complete, "written": written, "recovered": len(recovered), "recovered_pct": pct}
 
 
 def recover_messages(path: Path) -> tuple[list[tuple[str, int, bytes]], bool]:

@@ -30,6 +30,24 @@ def _link_table(reports: dict) -> dict:
     return table
 
 
+def can_bus_load(can_links: dict, sim_s: float, bitrate_bps: int | None = None) -> dict | None:
+    """Mean CAN bus load over the simulated time from the frames sent, as a range: without stuff
+    bits and with worst-case stuffing (the payloads are not kept to count the real stuff bits)."""
+    from transport.can_codec import VehicleCanCodec
+    from transport.socketcand_server import DEFAULT_BITRATE_BPS, can_frame_bit_bounds
+    if sim_s <= 0 or not can_links:
+        return None
+    bitrate = bitrate_bps or DEFAULT_BITRATE_BPS
+    db = VehicleCanCodec().database
+    lo = hi = 0
+    for name, c in can_links.items():
+        b_lo, b_hi = can_frame_bit_bounds(db.get_message_by_name(name).length)
+        lo += c["sent"] * b_lo
+        hi += c["sent"] * b_hi
+    return {"bitrate_bps": bitrate, "load_min_pct": round(100.0 * lo / (sim_s * bitrate), 1),
+            "load_max_pct": round(100.0 * hi / (sim_s * bitrate), 1)}
+
+
 def build_summary(sup, wall_total_s: float) -> dict:
     reports = sup.reports
     world = reports.get("world", {})
@@ -42,8 +60,17 @@ def build_summary(sup, wall_total_s: float) -> dict:
     for name in ("plant", "ecu", "world"):
         if name in sup.procs and name not in reports:
             problems.append(f"no final report from {name}")
+    recovery = None
     if sup.procs and recorder is None:
-        problems.append("the recorder did not report; run.mcap may be incomplete")
+        from rig.recorder import recovery_report
+        recovery = recovery_report(sup.run_dir)
+        if recovery["complete"]:
+            problems.append("the recorder did not report")
+        else:
+            known = (f"{recovery['recovered']} of {recovery['written']} records written "
+                     f"({recovery['recovered_pct']} %)") if recovery["written"] else f"{recovery['recovered']} records"
+            problems.append(f"the recorder did not report; run.mcap is unfinished: a stream reader "
+                            f"(rig.recorder.recover_messages) recovers {known}")
     elif recorder and recorder.get("missing"):
         problems.append(f"records missing from run.mcap: {recorder['missing']}")
 
@@ -94,6 +121,8 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "deadline_misses": {n: c.get("deadline_misses", 0) for n, c in clocks.items()},
         "clocks": clocks,
         "can_bus": sup.can_description,
+        "can_bus_load": can_bus_load(links.get("can", {}), sim_s),
+        "rate_scale": sup.opts.rate_scale,
         "links": links,
         "impairment": impairment,
         "e2e": e2e,
@@ -105,6 +134,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "totals": {kind: {k: sum(m[k] for m in msgs.values()) for k in ("sent", "received", "dropped")}
                    for kind, msgs in links.items()},
         "recorder": recorder,
+        "recording_recovery": recovery,
         "ecu": reports.get("ecu", {}).get("findings", {}),
     }
 
@@ -140,6 +170,14 @@ def format_summary(s: dict) -> str:
         lines.append(" deadline misses: " + ", ".join(f"{n} {c}" for n, c in sorted(misses.items())))
     if s.get("can_bus"):
         lines.append(f" CAN: {s['can_bus']}")
+    load = s.get("can_bus_load")
+    if load:
+        lines.append(f" CAN bus load (simulated time, {load['bitrate_bps'] // 1000} kbit/s): "
+                     f"{load['load_min_pct']}-{load['load_max_pct']} %"
+                     + ("  OVER CAPACITY: a real bus at this bit rate could not carry it"
+                        if load["load_min_pct"] > 100 else ""))
+    if (s.get("rate_scale") or 1) > 1:
+        lines.append(f" load test: every periodic message sent {s['rate_scale']} times per cycle (--rate-scale)")
     lines.append(f" {'link':<28}{'sent':>9}{'received':>10}{'dropped':>9}")
     for kind in ("can", "udp"):
         for msg, c in s["links"].get(kind, {}).items():

@@ -54,6 +54,7 @@ class UpOptions:
     progress: bool = True
     lateral: str | None = None                          # overrides the scenario's ecu.lateral
     impairment: dict = field(default_factory=dict)      # link -> ImpairmentSpec.to_dict()
+    rate_scale: int = 1                                 # every periodic message sent this many times per cycle
     options: dict = field(default_factory=dict)
 
 
@@ -191,7 +192,8 @@ class Supervisor:
             udp={"ecu": ["127.0.0.1", free_port(socket.SOCK_DGRAM)],
                  "world": ["127.0.0.1", free_port(socket.SOCK_DGRAM)]},
             scenario=self.scenario.to_dict(), fmu_path=str(fmu),
-            options={**self.opts.options, "impairment": self.opts.impairment})
+            options={**self.opts.options, "impairment": self.opts.impairment,
+                     "rate_scale": self.opts.rate_scale})
         cfg.write(self.run_dir / "config.json")
         return cfg
 

@@ -31,6 +31,15 @@ CAN_MAX_COUNTER_JUMP = 3     # up to two lost frames in a row still count as OK 
 UDP_MAX_SEQUENCE_JUMP = 3
 
 
+def _check_repeat(repeat: int) -> int:
+    """``repeat`` (the run's ``--rate-scale``): how many times each periodic message is sent per
+    cycle. The copies go back to back at the cycle's tick, each a new frame (next alive counter
+    or sequence number, fresh CRC), so receivers and the recorder carry ``repeat`` times the load."""
+    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+        raise ValueError(f"repeat (rate scale) must be a whole number >= 1, got {repeat!r}")
+    return repeat
+
+
 def build_impairments(specs: dict[str, dict], sender: str, seed: int) -> Impairments:
     """The impairments of the links ``sender`` sends on, from the run's ``options["impairment"]``."""
     out: Impairments = {}
@@ -94,8 +103,9 @@ class CanLinkEnd(InputReader):
     _now_ns = 0
 
     def __init__(self, bus: can.BusABC, codec: VehicleCanCodec, node: str, sent: dict[str, int],
-                 record: Recorder, impairments: Impairments | None = None) -> None:
+                 record: Recorder, impairments: Impairments | None = None, repeat: int = 1) -> None:
         self.bus, self.codec, self.node = bus, codec, node
+        self.repeat = _check_repeat(repeat)
         self.sends = set(codec.messages_sent_by(node))
         self.impairments = _own(impairments, self.sends)
         self.consumes = set(codec.messages_received_by(node))
@@ -114,18 +124,23 @@ class CanLinkEnd(InputReader):
 
     @classmethod
     def open(cls, can_cfg, node: str, sent: dict[str, int], record: Recorder,
-             impairments: Impairments | None = None) -> "CanLinkEnd":
+             impairments: Impairments | None = None, repeat: int = 1) -> "CanLinkEnd":
         """Open the run's configured bus (a ``rig.run_config.CanConfig``) and say which it is in the log."""
         bus, desc = open_can_bus(can_cfg.interface, can_cfg.channel, host=can_cfg.host, port=can_cfg.port)
         log.info("CAN: %s", desc)
-        return cls(bus, VehicleCanCodec(), node, sent, record, impairments)
+        return cls(bus, VehicleCanCodec(), node, sent, record, impairments, repeat)
 
     def shutdown(self) -> None:
         self.bus.shutdown()
 
     def send(self, name: str, signals: dict, t_ns: int) -> None:
+        """Encode and send one frame of ``name`` (``repeat`` frames, each with the next alive counter)."""
         if name not in self.sends:
             raise ValueError(f"{self.node} does not send {name}; it sends {sorted(self.sends)}")
+        for _ in range(self.repeat):
+            self._send_one(name, signals, t_ns)
+
+    def _send_one(self, name: str, signals: dict, t_ns: int) -> None:
         try:
             msg = self.codec.encode(name, signals)
         except ValueError as exc:
@@ -209,8 +224,9 @@ class UdpLinkEnd(InputReader):
     """One process's UDP socket: sends one datagram type, receives another."""
 
     def __init__(self, endpoint: UdpEndpoint, sends: list[str], receives: list[str], sent: dict[str, int],
-                 record: Recorder, impairments: Impairments | None = None) -> None:
+                 record: Recorder, impairments: Impairments | None = None, repeat: int = 1) -> None:
         self.endpoint = endpoint
+        self.repeat = _check_repeat(repeat)
         self.sends, self.consumes = set(sends), set(receives)
         self.impairments = _own(impairments, self.sends)
         self.counts = {name: 0 for name in receives}
@@ -224,8 +240,13 @@ class UdpLinkEnd(InputReader):
         self.on_message: Callable[[udp_codec.Header, object], None] | None = None
 
     def send(self, msg, t_ns: int, valid: bool = True) -> None:
+        """Send ``msg`` (``repeat`` datagrams, each with the next sequence number)."""
         if msg.NAME not in self.sends:
             raise ValueError(f"this link sends {sorted(self.sends)}, not {msg.NAME}")
+        for _ in range(self.repeat):
+            self._send_one(msg, t_ns, valid)
+
+    def _send_one(self, msg, t_ns: int, valid: bool) -> None:
         seq = self._seq[msg.NAME]
         self._seq[msg.NAME] += 1
         item = (msg, udp_codec.encode(msg, seq, t_ns, valid),

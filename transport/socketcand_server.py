@@ -90,6 +90,16 @@ def _bits_of(value: int, width: int) -> list[int]:
     return [(value >> (width - 1 - i)) & 1 for i in range(width)]
 
 
+def can_frame_bit_bounds(dlc: int) -> tuple[int, int]:
+    """Fewest and most bits a standard-id classic CAN data frame of ``dlc`` bytes takes on the bus
+    (no stuff bits / worst-case stuffing, interframe space included): 47 + 8 dlc, plus at most
+    (34 + 8 dlc - 1) // 4 stuff bits (Davis et al. 2007)."""
+    if not 0 <= dlc <= 8:
+        raise ValueError(f"classic CAN carries 0 to 8 data bytes, got {dlc}")
+    base = 47 + 8 * dlc
+    return base, base + (34 + 8 * dlc - 1) // 4
+
+
 def can_frame_bit_count(can_id: int, data: bytes | bytearray, is_extended_id: bool = False,
                         include_interframe_space: bool = True) -> int:
     """Number of bits a classic CAN data frame occupies on the bus, stuff bits included.

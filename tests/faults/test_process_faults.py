@@ -63,9 +63,10 @@ def test_a_dead_or_stopped_process_ends_the_run_as_a_rig_error(tmp_path, rig, mo
     assert sum(counts.values()) == sum(s["recorder"]["per_topic"].values()) > 0
 
 
-def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_path, rig):
-    out = tmp_path / "recorder_killed"
-    p = rig.start(out, "--scenario", "fars145")
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_path, rig, mode):
+    out = tmp_path / f"recorder_killed_{mode}"
+    p = rig.start(out, "--scenario", "fars145", *(["--realtime"] if mode == "realtime" else []))
     rig.wait_running(p, out, min_bytes=400_000)
     os.kill(_pid_of(out, "rig.recorder"), signal.SIGKILL)
     stdout, stderr = p.communicate(timeout=120)
@@ -75,11 +76,18 @@ def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_
     assert rig.processes_of(out) == []
     with open(out / "run.mcap", "rb") as f, pytest.raises(Exception):
         make_reader(f).get_summary().statistics  # no summary section: the file was never finished
-    from rig.recorder import recover_messages
+    from rig.recorder import recover_messages, records_written
     recovered, complete = recover_messages(out / "run.mcap")
     assert not complete
-    # 400 kB of 4 KiB chunks were on disk before the kill (about 300 bytes a record): all readable
-    assert len(recovered) > 1000
+    written = records_written(out)
+    rec = s["recording_recovery"]
+    assert rec == {"complete": False, "written": written, "recovered": len(recovered),
+                   "recovered_pct": round(100.0 * len(recovered) / written, 2)}
+    assert f"recovers {len(recovered)} of {written} records" in s["reason"]
+    print(f"\n[faults] {mode}: recorder kill -9: {len(recovered)} of {written} records written "
+          f"recovered ({rec['recovered_pct']} %), lost {written - len(recovered)}")
+    # only the open 4 KiB chunk is lost: at least 99 % of what was written
+    assert written > 1000 and len(recovered) >= 0.99 * written
     assert {t for t, _, _ in recovered} >= {"/can/SteeringCommand", "/udp/EgoState", "/telemetry/world"}
 
 
