@@ -47,3 +47,23 @@ def test_a_port_in_use_is_a_clear_error():
         port = s.getsockname()[1]
         with pytest.raises(RigInitializationError, match=f"UDP port {port} on 127.0.0.1 is already in use"):
             UdpEndpoint(("127.0.0.1", port), ("127.0.0.1", 9))
+
+
+def test_two_rigs_on_one_machine_do_not_cross_talk(tmp_path, rig):
+    """Two runs at the same time, one of them with the safety filter off: each gets its own
+    ports and Zenoh key space, counts stay exact, nobody sees the other's traffic."""
+    a = rig.start(tmp_path / "a", "--scenario", "fars145", "--realtime")
+    b = rig.start(tmp_path / "b", "--scenario", "fars145", "--realtime", "--no-safety")
+    out_a, out_b = a.communicate(timeout=180), b.communicate(timeout=180)
+    assert a.returncode == 0, out_a[1][-2000:]
+    assert b.returncode == 1, out_b[1][-2000:]  # the collision run fails, as it does alone
+    sa, sb = (json.loads((tmp_path / n / "summary.json").read_text()) for n in ("a", "b"))
+    cfg_a, cfg_b = (json.loads((tmp_path / n / "config.json").read_text()) for n in ("a", "b"))
+    assert cfg_a["zenoh_endpoint"] != cfg_b["zenoh_endpoint"] and cfg_a["udp"] != cfg_b["udp"]
+    assert cfg_a["run_id"] != cfg_b["run_id"]
+    for s in (sa, sb):
+        assert all(v == 0 for v in s["foreign"].values()), s["foreign"]
+        for kind in ("can", "udp"):
+            for name, c in s["links"][kind].items():
+                assert c["received"] == c["sent"], (name, c)
+    assert sa["collision"] is False and sb["collision"] is True
