@@ -90,6 +90,16 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return status
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from rig.report import ReportError, report
+    try:
+        report(args.run_dir, out=args.out)
+    except ReportError as exc:
+        print(f"rig report: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rig", description="Vehicle HIL / VVE co-simulation rig")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -126,6 +136,10 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=_cmd_sweep)
     s = sub.add_parser("scenarios", help="list the scenario files")
     s.set_defaults(func=_cmd_scenarios)
+    r = sub.add_parser("report", help="plots, an HTML page and a Foxglove layout of a run, from its run.mcap")
+    r.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run's folder (the one that holds run.mcap)")
+    r.add_argument("--out", type=Path, default=None, help="folder for the report (default: RUN_DIR/report)")
+    r.set_defaults(func=_cmd_report)
     return ap
 
 
