@@ -50,6 +50,7 @@ class EcuProcess(RigProcess):
                               sent=self.sent, record=self.record, impairments=imps, repeat=self.rate_scale)
         self.udp.on_message = self._on_datagram
         self.readers = [self.can, self.udp]
+        self.vve = _VveEgoSource(cfg, self) if "vve" in cfg.options else None
         self.route = Route(sc.ego.route_m, sc.ego.speed_mps)
         p = sc.ecu.params
         self.decision = make_controller("decision", sc.ecu.decision, p.get("decision"))
@@ -88,6 +89,8 @@ class EcuProcess(RigProcess):
         self.objects_t_s = t_s
 
     def _ego(self, t_s: float) -> EgoState | None:
+        if self.vve is not None:
+            return self.vve.ego(t_s)
         latest = self.can.latest
         if not all(m in latest for m in STATE_MESSAGES):
             return None
@@ -102,9 +105,10 @@ class EcuProcess(RigProcess):
         if ego is None:
             return {"state": "waiting for vehicle state"}
         t_ns = int(round(t_s * 1e9))
-        mot = self.can.latest["VehicleMotion"]
+        lat_accel = self.can.latest["VehicleMotion"]["LatAccel"] if self.vve is None \
+            else ego.speed_mps * ego.yaw_rate_radps
         self.udp.send(udp_codec.EgoState(ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps, ego.yaw_rate_radps,
-                                         ego.ax_mps2, mot["LatAccel"], ego.steer_angle_rad), t_ns)
+                                         ego.ax_mps2, lat_accel, ego.steer_angle_rad), t_ns)
         objects = []
         if t_s - self.objects_t_s <= OBJECT_LIST_MAX_AGE_S:
             objects = [o.predicted(t_s) for o in self.objects]
@@ -122,7 +126,12 @@ class EcuProcess(RigProcess):
             log.error("non-finite command %s at t=%.2f s; sending a safe brake instead", cmd, t_s)
             self.findings["nonfinite_commands"] += 1
             cmd = MotionCommand(SAFE_BRAKE_MPS2, ego.steer_angle_rad if math.isfinite(ego.steer_angle_rad) else 0.0)
-        stale = {"vehicle_state": any(self.can.freshness.stale(m, STATE_STALE_PERIODS) for m in STATE_MESSAGES),
+        if self.vve is None:
+            state_stale = {"vehicle_state": any(self.can.freshness.stale(m, STATE_STALE_PERIODS)
+                                                for m in STATE_MESSAGES)}
+        else:  # VVE: the vehicle state is the GNSS stream, and the RTK fix must hold
+            state_stale = self.vve.stale(t_s, t_ns)
+        stale = {**state_stale,
                  "object_list": self.udp.freshness.stale(udp_codec.ObjectList.NAME, OBJECTS_STALE_PERIODS)}
         change = self.watchdog.update(stale)
         if change == "entered":
@@ -159,12 +168,82 @@ class EcuProcess(RigProcess):
         return {"intervened": intervened}
 
     def report(self) -> dict:
-        return {"links": {"can": self.can.stats(), "udp": self.udp.stats()}, "findings": self.findings,
-                "watchdog": self.watchdog.summary()}
+        links = {"can": self.can.stats(), "udp": self.udp.stats()}
+        out = {"findings": self.findings, "watchdog": self.watchdog.summary()}
+        if self.vve is not None:
+            links["gnss"] = self.vve.link.stats()
+            out["vve"] = self.vve.summary()
+        return {"links": links, **out}
 
     def close(self) -> None:
         self.can.shutdown()
         self.udp.endpoint.shutdown()
+        if self.vve is not None:
+            self.vve.link.endpoint.shutdown()
+
+
+class _VveEgoSource:
+    """VVE mode: the ego state from the car's NMEA stream (``virtual_env.gnss_pose``) instead of
+    the plant's CAN frames, with the RTK fix quality honoured: a fix below the run's minimum
+    quality is flagged at once (event ``rtk_fix_lost``) and, once it has lasted
+    ``fix_lost_timeout_s``, puts the ECU into its safe state until the fix is back."""
+
+    GNSS_STALE_PERIODS = 3  # no epoch for three GNSS periods: the vehicle state is stale
+
+    def __init__(self, cfg: RunConfig, proc: "EcuProcess") -> None:
+        from rig.vve import transform_from_options
+        from transport.gnss_link import GnssLinkEnd
+        from transport.gnss_trace import FixQuality
+        from virtual_env.gnss_pose import GnssPoseTracker
+        vve = cfg.options["vve"]
+        self.proc = proc
+        self.link = GnssLinkEnd(UdpEndpoint(cfg.udp_address("ecu_gnss"), cfg.udp_address("gnss_ecu")), "ecu",
+                                vve["rate_hz"])
+        proc.readers.append(self.link)
+        self.tracker = GnssPoseTracker(transform_from_options(vve), vve["utc_tod_at_start_s"],
+                                       vve["start_heading_rad"])
+        self.min_quality = FixQuality[vve["min_quality"]]
+        self.timeout_s = float(vve["fix_lost_timeout_s"])
+        self.wheelbase_m = 4.0
+        self.lost_since_s: float | None = None
+        self.fix_lost_episodes = 0
+        self.quality_seen: dict[str, int] = {}
+
+    def ego(self, t_s: float) -> EgoState | None:
+        for got in self.link.new_fixes:
+            self.tracker.add_fix(got.fix)
+            q = got.fix.quality.name
+            self.quality_seen[q] = self.quality_seen.get(q, 0) + 1
+        self.link.new_fixes.clear()
+        p = self.tracker.pose_at(t_s)
+        if p is None:
+            return None
+        v = p.speed_mps
+        steer = math.atan(self.wheelbase_m * p.yaw_rate_radps / v) if v > 0.5 else 0.0
+        return EgoState(t_s=t_s, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, speed_mps=v,
+                        yaw_rate_radps=p.yaw_rate_radps, ax_mps2=p.accel_mps2, steer_angle_rad=steer)
+
+    def stale(self, t_s: float, t_ns: int) -> dict[str, bool]:
+        fix = self.tracker.fix_pose
+        lost = fix is not None and fix.quality < self.min_quality
+        if lost and self.lost_since_s is None:
+            self.lost_since_s = t_s
+            self.fix_lost_episodes += 1
+            log.warning("t=%.2f s: RTK fix lost (%s < %s)", t_s, fix.quality.name, self.min_quality.name)
+            self.proc.record("/events", t_ns, {"source": "ecu", "event": "rtk_fix_lost",
+                                               "detail": {"quality": fix.quality.name}})
+        elif not lost and self.lost_since_s is not None:
+            log.info("t=%.2f s: RTK fix back (%s)", t_s, fix.quality.name)
+            self.proc.record("/events", t_ns, {"source": "ecu", "event": "rtk_fix_regained",
+                                               "detail": {"quality": fix.quality.name,
+                                                          "lost_for_s": round(t_s - self.lost_since_s, 3)}})
+            self.lost_since_s = None
+        return {"gnss": self.link.stale(self.GNSS_STALE_PERIODS),
+                "rtk_fix": self.lost_since_s is not None and t_s - self.lost_since_s >= self.timeout_s}
+
+    def summary(self) -> dict:
+        return {"fix_quality_seen": self.quality_seen, "rtk_fix_lost_episodes": self.fix_lost_episodes,
+                "heading_sources": self.tracker.heading_sources}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,7 +17,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
                          can_interface=args.can_interface, can_channel=args.can_channel,
                          can_host=args.can_host, can_port=args.can_port, seed=args.seed,
                          progress=not args.quiet, lateral=args.lateral,
-                         impairment=impairment_from_args(args), rate_scale=args.rate_scale)
+                         impairment=impairment_from_args(args), rate_scale=args.rate_scale,
+                         vve=vve_from_args(args))
         return up(opts)
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
@@ -25,6 +26,36 @@ def _cmd_up(args: argparse.Namespace) -> int:
     except (RigError, ValueError) as exc:
         print(f"rig: {exc}", file=sys.stderr)
         return EXIT_ERROR
+
+
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != n or not all(v == v and abs(v) != float("inf") for v in values):
+        raise ValueError(f"{what} takes {n} comma-separated numbers, got {text!r}")
+    return values
+
+
+def vve_from_args(args: argparse.Namespace):
+    """The ``--vve`` options (None without ``--vve``)."""
+    if not args.vve:
+        for opt in ("trace", "trace_start", "vve_datum", "vve_rotation_deg", "vve_offset", "lever_arm"):
+            if getattr(args, opt) is not None:
+                raise ValueError(f"--{opt.replace('_', '-')} needs --vve")
+        return None
+    import math
+    from rig.vve import VveOptions
+    if args.trace is None:
+        raise ValueError("--vve needs --trace FILE (a recorded GNSS trace: NMEA log, RTKLIB .pos or UBX)")
+    return VveOptions(
+        trace=args.trace, trace_start_s=args.trace_start,
+        datum=_floats(args.vve_datum, 3, "--vve-datum") if args.vve_datum else None,
+        rotation_rad=None if args.vve_rotation_deg is None else math.radians(args.vve_rotation_deg),
+        offset_m=_floats(args.vve_offset, 2, "--vve-offset") if args.vve_offset else None,
+        lever_arm_m=_floats(args.lever_arm, 3, "--lever-arm") if args.lever_arm else (0.0, 0.0, 0.0),
+        min_quality=args.gnss_min_quality, fix_lost_timeout_s=args.fix_lost_timeout)
 
 
 def _rate_scale(text: str) -> int:
@@ -119,6 +150,23 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--rate-scale", type=_rate_scale, default=1, metavar="N",
                    help="load test: send every periodic CAN frame and datagram N times per cycle (1-100)")
     _add_impairment_options(u)
+    v = u.add_argument_group("VVE mode (a recorded GNSS trace plays the real car)")
+    v.add_argument("--vve", action="store_true", help="replay --trace as the real vehicle instead of the plant")
+    v.add_argument("--trace", type=Path, default=None, help="NMEA log, RTKLIB .pos or u-blox UBX file")
+    v.add_argument("--trace-start", type=float, default=None, metavar="S",
+                   help="start S seconds after the trace's first fix (default: when the car first moves "
+                        "at 80 %% of the scenario's start speed)")
+    v.add_argument("--vve-datum", default=None, metavar="LAT,LON,H", help="ENU datum (default: the first fix)")
+    v.add_argument("--vve-rotation-deg", type=float, default=None, metavar="DEG",
+                   help="explicit map rotation (with --vve-offset; default: start pose onto the spawn pose)")
+    v.add_argument("--vve-offset", default=None, metavar="X,Y", help="explicit map offset [m]")
+    v.add_argument("--lever-arm", default=None, metavar="X,Y,Z",
+                   help="antenna position in the vehicle frame [m] (x forward, y left, z up)")
+    v.add_argument("--gnss-min-quality", default="rtk_fixed",
+                   choices=["rtk_fixed", "rtk_float", "dgps", "single"],
+                   help="below this the RTK fix counts as lost (default rtk_fixed)")
+    v.add_argument("--fix-lost-timeout", type=float, default=1.0, metavar="S",
+                   help="a lost fix puts the ECU in its safe state after S seconds (default 1)")
     u.set_defaults(func=_cmd_up)
     w = sub.add_parser("sweep", help="a grid of rig up runs in parallel, with CSV, JSON, plots and a table")
     w.add_argument("--scenario", required=True)

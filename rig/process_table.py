@@ -22,7 +22,17 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("ecu", "ecu.main", "dSPACE MicroAutobox (the ECU)", lockstep=True),
     ProcessSpec("world", "virtual_env.main", "the CARLA PC (virtual world, VRUs, sensors)", lockstep=True),
 )
+# VVE replay: a recorded GNSS trace plays the real car, so the receiver stands where the plant was.
+GNSS_REPLAYER = ProcessSpec("gnss", "rig.gnss_replayer", "the real car's RTK receiver (a recorded trace)",
+                            lockstep=True)
+VVE_REPLAY_PROCESSES: tuple[ProcessSpec, ...] = (PROCESSES[0], GNSS_REPLAYER, *PROCESSES[2:])
 # The rig's own loopback CAN bus, started first where the kernel has no SocketCAN.
 CAN_BUS_MODULE = "transport.socketcand_server"
 
 LOCKSTEP_PROCESSES = tuple(p.name for p in PROCESSES if p.lockstep)
+
+
+def processes_for(vve_mode: str | None) -> tuple[ProcessSpec, ...]:
+    """The process table of a run: HIL (and VVE closed loop, where the plant plays the car and
+    emits its GNSS fixes itself) or VVE replay."""
+    return VVE_REPLAY_PROCESSES if vve_mode == "replay" else PROCESSES

@@ -22,11 +22,14 @@ def _link_table(reports: dict) -> dict:
             for msg, n in link.get("dropped", {}).items():
                 bad[msg] = bad.get(msg, 0) + n
     udp_names = {t.NAME for t in udp_codec.DATAGRAM_TYPES.values()}
+    from transport.gnss_link import GNSS_MESSAGES
+    gnss_names = set(GNSS_MESSAGES.values())
     table: dict[str, dict] = {"can": {}, "udp": {}}
     for msg in sorted(set(sent) | set(received)):
         s, r = sent.get(msg, 0), received.get(msg, 0)
-        table["udp" if msg in udp_names else "can"][msg] = {"sent": s, "received": r, "dropped": s - r,
-                                                             "invalid": bad.get(msg, 0)}
+        kind = "udp" if msg in udp_names else "gnss" if msg in gnss_names else "can"
+        table.setdefault(kind, {})[msg] = {"sent": s, "received": r, "dropped": s - r,
+                                           "invalid": bad.get(msg, 0)}
     return table
 
 
@@ -48,16 +51,44 @@ def can_bus_load(can_links: dict, sim_s: float, bitrate_bps: int | None = None) 
             "load_max_pct": round(100.0 * hi / (sim_s * bitrate), 1)}
 
 
+def _vve_summary(vve: dict, reports: dict, world: dict) -> dict:
+    """VVE: the trace, the transform, what the receivers saw, and when the ECU first reacted."""
+    ecu = reports.get("ecu", {})
+    first = (ecu.get("findings") or {}).get("first_intervention_t_s")
+    contact = world.get("collision_t_s")
+    if first is None:
+        finding = "the ECU never intervened"
+    else:
+        finding = f"the ECU first intervened (braking) at t={first:.2f} s"
+    if contact is not None:
+        finding += (f"; on the recorded path the car meets actor {world.get('collision_with')} at t={contact:.2f} s"
+                    + (f", {contact - first:.2f} s after that first intervention" if first is not None else ""))
+    elif world.get("min_distance_m") is not None:
+        finding += f"; the recorded path passes the VRUs at {world['min_distance_m']:.2f} m at the least"
+    gnss = reports.get("gnss", {})
+    return {"mode": vve["mode"], "trace": vve["trace"], "segment_start_s": round(vve["segment_start_s"], 3),
+            "fixes_sent": gnss.get("fixes_sent"), "quality_sent": gnss.get("quality_sent"),
+            "ecu": ecu.get("vve"), "transform": vve["transform"], "actors_moved": vve["actors_moved"],
+            "first_intervention_t_s": first, "contact_t_s": contact, "finding": finding}
+
+
 def build_summary(sup, wall_total_s: float) -> dict:
     reports = sup.reports
     world = reports.get("world", {})
     links = _link_table({k: v for k, v in reports.items() if k != "recorder"})
+    # VVE replay: the ECU's commands go on the bus for the real car; no rig process receives them
+    from rig.supervisor import message_consumers
+    consumers = message_consumers()
+    for msgs in links.values():
+        for msg, c in msgs.items():
+            if sup.procs and consumers.get(msg) not in sup.procs:
+                c.update(received=0, dropped=0, receiver=None)
     recorder = reports.get("recorder")
     sim_s = sup.frames_run * 0.01
     problems: list[str] = []
     if sup.error:
         problems.append(sup.error)
-    for name in ("plant", "ecu", "world"):
+    for name in ("plant", "gnss", "ecu", "world"):
         if name in sup.procs and name not in reports:
             problems.append(f"no final report from {name}")
     recovery = None
@@ -79,8 +110,13 @@ def build_summary(sup, wall_total_s: float) -> dict:
     collision = bool(world.get("collision", False))
     finished = bool(world.get("finished", False))
     lateral = world.get("lateral", {})
+    vve = getattr(sup, "vve", None)
+    vve_summary = _vve_summary(vve, reports, world) if vve else None
     if problems:
         verdict, reason = "error", "; ".join(problems)
+    elif vve and vve["mode"] == "replay":
+        # Open loop: the recorded car cannot react, so there is no pass or fail, only what the ECU did.
+        verdict, reason = "replayed", vve_summary["finding"]
     elif collision:
         verdict, reason = "fail", f"collision with {world.get('collision_with')} at t={world.get('collision_t_s')} s"
     elif min_d is not None and min_d < pc.min_distance_m:
@@ -135,6 +171,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
                    for kind, msgs in links.items()},
         "recorder": recorder,
         "recording_recovery": recovery,
+        "vve": vve_summary,
         "ecu": reports.get("ecu", {}).get("findings", {}),
     }
 
@@ -150,6 +187,14 @@ def format_summary(s: dict) -> str:
         f" collision: {'YES' if s['collision'] else 'no'}    minimum distance: "
         f"{'-' if d is None else f'{d:.2f} m'}    ego finished: {'yes' if s['ego_finished'] else 'no'}",
     ]
+    vve = s.get("vve")
+    if vve:
+        q = ", ".join(f"{k} {n}" for k, n in (vve.get("quality_sent") or {}).items())
+        lines.insert(3, f" VVE {vve['mode']}: {vve['trace']} from {vve['segment_start_s']:.0f} s, "
+                        f"{vve['fixes_sent']} fixes sent ({q})" if vve["mode"] == "replay" else f" VVE {vve['mode']}")
+        ecu = vve.get("ecu") or {}
+        if ecu.get("rtk_fix_lost_episodes"):
+            lines.insert(4, f" RTK fix lost {ecu['rtk_fix_lost_episodes']} times (ECU safe state after the timeout)")
     vrus = sorted((s.get("vru") or {}).items(),
                   key=lambda kv: math.inf if kv[1].get("min_distance_m") is None else kv[1]["min_distance_m"])
     num = lambda v, unit: "-" if v is None else f"{v:.2f} {unit}"
@@ -179,9 +224,14 @@ def format_summary(s: dict) -> str:
     if (s.get("rate_scale") or 1) > 1:
         lines.append(f" load test: every periodic message sent {s['rate_scale']} times per cycle (--rate-scale)")
     lines.append(f" {'link':<28}{'sent':>9}{'received':>10}{'dropped':>9}")
-    for kind in ("can", "udp"):
+    for kind in ("can", "udp", "gnss"):
         for msg, c in s["links"].get(kind, {}).items():
-            lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{c['received']:>10}{c['dropped']:>9}")
+            if c["sent"] == 0 and c["received"] == 0:
+                continue  # a message nobody in this run sends (VVE replay: the plant's state frames)
+            if "receiver" in c:  # nobody in the rig listens (VVE replay: the real car's actuators)
+                lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{'-':>10}{'-':>9}  (for the real car)")
+            else:
+                lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{c['received']:>10}{c['dropped']:>9}")
     for link, st in (s.get("impairment") or {}).items():
         lines.append(f"  impairment {link}: {st['spec']}: {st['submitted']} submitted, {st['dropped']} lost, "
                      f"{st['duplicated']} duplicated, {st['reordered']} held back, {st['pending_at_end']} in flight at the end")

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from rig.control_plane import ControlPlane, key_source, open_session
 from rig.errors import RigError, RigInitializationError, RigOperationError, RigTimeoutError
-from rig.process_table import CAN_BUS_MODULE, LOCKSTEP_PROCESSES, PROCESSES
+from rig.process_table import CAN_BUS_MODULE, processes_for
 from rig.run_config import CanConfig, RunConfig
 from rig.scenario import Scenario, load_scenario
 from transport import udp_codec
@@ -55,6 +55,7 @@ class UpOptions:
     lateral: str | None = None                          # overrides the scenario's ecu.lateral
     impairment: dict = field(default_factory=dict)      # link -> ImpairmentSpec.to_dict()
     rate_scale: int = 1                                 # every periodic message sent this many times per cycle
+    vve: "VveOptions | None" = None                     # VVE mode: a recorded GNSS trace plays the car
     options: dict = field(default_factory=dict)
 
 
@@ -91,6 +92,8 @@ def message_consumers() -> dict[str, str]:
     consumers.update({m: "ecu" for m in codec.messages_received_by("ECU")})
     for t in udp_codec.DATAGRAM_TYPES.values():
         consumers[t.NAME] = t.RECEIVER
+    from transport.gnss_link import GNSS_MESSAGES
+    consumers.update({name: dest for dest, name in GNSS_MESSAGES.items()})
     return consumers
 
 
@@ -102,6 +105,12 @@ class Supervisor:
             self.scenario = dataclasses.replace(
                 self.scenario, ecu=dataclasses.replace(self.scenario.ecu, lateral=opts.lateral))
         self.run_dir = new_run_dir(self.scenario.name, opts.out)
+        self.vve: dict | None = None
+        if opts.vve is not None:
+            from rig.vve import prepare_vve
+            self.scenario, self.vve = prepare_vve(self.scenario, opts.vve, say=self._say)
+        self.processes = processes_for(self.vve["mode"] if self.vve else None)
+        self.lockstep_names = tuple(p.name for p in self.processes if p.lockstep)
         self.procs: dict[str, subprocess.Popen] = {}
         self.cp: ControlPlane | None = None
         self.reports: dict[str, dict] = {}
@@ -173,6 +182,14 @@ class Supervisor:
             except (ValueError, TypeError) as exc:
                 raise ScenarioError(self.scenario.path, f"ecu.params.{slot}", str(exc)) from exc
 
+    def _udp_ports(self) -> dict[str, list]:
+        """The UDP sockets of the run, each bound on loopback: ECU and world, and in VVE mode the
+        GNSS sender's one socket per destination (``gnss_<dest>``) and each receiver's (``<dest>_gnss``)."""
+        names = ["ecu", "world"]
+        if self.vve:
+            names += ["gnss_ecu", "gnss_world", "ecu_gnss", "world_gnss"]
+        return {n: ["127.0.0.1", free_port(socket.SOCK_DGRAM)] for n in names}
+
     def _configure(self) -> RunConfig:
         from plant.fmu_build import ensure_fmu
         self._check_controllers()
@@ -189,11 +206,10 @@ class Supervisor:
             time_mode="realtime" if self.opts.realtime else "lockstep", dt_s=DT_S,
             seed=self.scenario.seed if self.opts.seed is None else self.opts.seed,
             safety=self.opts.safety, can=can_cfg,
-            udp={"ecu": ["127.0.0.1", free_port(socket.SOCK_DGRAM)],
-                 "world": ["127.0.0.1", free_port(socket.SOCK_DGRAM)]},
+            udp=self._udp_ports(),
             scenario=self.scenario.to_dict(), fmu_path=str(fmu),
             options={**self.opts.options, "impairment": self.opts.impairment,
-                     "rate_scale": self.opts.rate_scale})
+                     "rate_scale": self.opts.rate_scale, **({"vve": self.vve} if self.vve else {})})
         cfg.write(self.run_dir / "config.json")
         return cfg
 
@@ -276,7 +292,7 @@ class Supervisor:
             if self._interrupted:
                 raise RigOperationError("interrupted by the user")
             self.cp.put_json({"k": k, "t_ns": int(round(k * DT_S * 1e9)), "expect": self._expect()}, "tick")
-            pending = set(LOCKSTEP_PROCESSES)
+            pending = set(self.lockstep_names)
             timeout = ACK_TIMEOUT_S if k < 10 else HANG_TIMEOUT_S
             deadline = time.monotonic() + timeout
             while pending:
@@ -318,7 +334,7 @@ class Supervisor:
         self.cp.put_json({"op": "start", "t0_ns": t0_ns}, "cmd")
         end_ns = t0_ns + int(max_frames * DT_S * 1e9)
         last_print = 0.0
-        self._heard = {n: time.monotonic() + 1.0 for n in LOCKSTEP_PROCESSES}
+        self._heard = {n: time.monotonic() + 1.0 for n in self.lockstep_names}
         while time.monotonic_ns() < end_ns + 2_000_000_000:
             if self._interrupted:
                 raise RigOperationError("interrupted by the user")
@@ -344,7 +360,7 @@ class Supervisor:
         if self.cp is None:
             return
         reports_q = self._reports_q
-        want = [n for n in LOCKSTEP_PROCESSES if n in self.procs and n not in self._failed]
+        want = [n for n in self.lockstep_names if n in self.procs and n not in self._failed]
         if self.opts.realtime:
             # Real time: halt everyone first, so that the final sent counts are known.
             halted_q = self.cp.subscribe_queue("halted", "*")
@@ -416,11 +432,11 @@ class Supervisor:
             self.cp = ControlPlane(open_session("router", cfg.zenoh_endpoint), cfg.run_id)
             self._health_q = self.cp.subscribe_queue("health", "*")
             self._reports_q = self.cp.subscribe_queue("report", "*")
-            for spec in PROCESSES:
+            for spec in self.processes:
                 self._spawn(spec.name, spec.module, ["--config", str(self.run_dir / "config.json")])
             self._say(f"{self.scenario.name}: {self.scenario.title}\n"
                       f"run folder {self.run_dir}; {cfg.time_mode}; safety filter {'on' if cfg.safety else 'OFF'}")
-            self._wait_healthy([p.name for p in PROCESSES])
+            self._wait_healthy([p.name for p in self.processes])
             max_frames = int(round(self.scenario.end.duration_s / DT_S))
             if cfg.time_mode == "lockstep":
                 t_run = time.monotonic()
@@ -448,7 +464,7 @@ class Supervisor:
         summary = build_summary(self, time.monotonic() - t_wall)
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         print(format_summary(summary))
-        return {"pass": EXIT_PASS, "fail": EXIT_FAIL}.get(summary["verdict"], EXIT_ERROR)
+        return {"pass": EXIT_PASS, "replayed": EXIT_PASS, "fail": EXIT_FAIL}.get(summary["verdict"], EXIT_ERROR)
 
 
 def up(opts: UpOptions) -> int:

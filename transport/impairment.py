@@ -59,6 +59,8 @@ LINKS: dict[str, tuple[str, str]] = {
     "plant-ecu": ("plant", "ecu"),     # vehicle state CAN
     "ecu-world": ("ecu", "world"),     # ego state UDP
     "world-ecu": ("world", "ecu"),     # object list UDP
+    "gnss-ecu": ("gnss", "ecu"),       # NMEA epochs UDP (VVE: the receiver, or the plant's emulated one)
+    "gnss-world": ("gnss", "world"),
 }
 # What each link carries (DBC message names and datagram names), for help texts and reports.
 LINK_MESSAGES: dict[str, tuple[str, ...]] = {
@@ -66,6 +68,8 @@ LINK_MESSAGES: dict[str, tuple[str, ...]] = {
     "plant-ecu": ("VehicleDynamics", "VehicleMotion", "WheelSpeeds", "VehiclePosition", "VehicleHeading"),
     "ecu-world": ("EgoState",),
     "world-ecu": ("ObjectList",),
+    "gnss-ecu": ("GnssToEcu",),
+    "gnss-world": ("GnssToWorld",),
 }
 
 DEFAULT_REORDER_DELAY_S = 0.02   # two 100 Hz frames: the next message of a 100 Hz stream overtakes

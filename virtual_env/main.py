@@ -31,20 +31,51 @@ class WorldProcess(RigProcess):
                               sent=self.sent, record=self.record,
                               impairments=self.impairments())
         self.readers = [self.udp]
+        self.gnss = None
+        if "vve" in cfg.options:  # the ego is the real car: its pose comes from its GNSS fixes
+            from rig.vve import transform_from_options
+            from transport.gnss_link import GnssLinkEnd
+            from virtual_env.gnss_pose import GnssPoseTracker
+            vve = cfg.options["vve"]
+            self.gnss = GnssLinkEnd(UdpEndpoint(cfg.udp_address("world_gnss"), cfg.udp_address("gnss_world")),
+                                    "world", vve["rate_hz"])
+            self.readers.append(self.gnss)
+            self.tracker = GnssPoseTracker(transform_from_options(vve), vve["utc_tod_at_start_s"],
+                                           vve["start_heading_rad"])
         self.list_id = 0
         self.ego_stale = False
         self.ego_stale_episodes = 0
         self._ego_seq = -1
 
+    def _ego_from_gnss(self, t_s: float) -> None:
+        """VVE: every new fix is placed in the virtual world (recorded on ``/world/gnss_fix``: the
+        virtual ego path at the fixes); the ego pose of this frame is the latest one carried forward."""
+        for got in self.gnss.new_fixes:
+            p = self.tracker.add_fix(got.fix)
+            if p is not None:
+                self.record("/world/gnss_fix", int(round(t_s * 1e9)),
+                            {"t_fix_utc_s": p.t_fix_s, "x_m": p.x_m, "y_m": p.y_m, "yaw_rad": p.yaw_rad,
+                             "speed_mps": p.speed_mps, "quality": p.quality.name,
+                             "heading_source": p.heading_source, "lat_deg": got.fix.lat_deg,
+                             "lon_deg": got.fix.lon_deg})
+        self.gnss.new_fixes.clear()
+        p = self.tracker.pose_at(t_s)
+        if p is not None:
+            self.world.set_ego(EgoPose(p.x_m, p.y_m, p.yaw_rad, p.speed_mps))
+
     def step(self, frame: int, t_s: float, frames_elapsed: int) -> dict:
-        got = self.udp.latest.get(udp_codec.EgoState.NAME)
-        if got is not None and got[0].sequence != self._ego_seq:
-            header, ego = got
-            self._ego_seq = header.sequence
-            self.world.set_ego(EgoPose(ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps))
+        if self.gnss is not None:
+            self._ego_from_gnss(t_s)
+        else:
+            got = self.udp.latest.get(udp_codec.EgoState.NAME)
+            if got is not None and got[0].sequence != self._ego_seq:
+                header, ego = got
+                self._ego_seq = header.sequence
+                self.world.set_ego(EgoPose(ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps))
         res = self.world.step(frame, t_s, frames_elapsed)
         t_ns = int(round(t_s * 1e9))
-        stale = self.udp.freshness.stale(udp_codec.EgoState.NAME, EGO_STALE_PERIODS)
+        stale = self.udp.freshness.stale(udp_codec.EgoState.NAME, EGO_STALE_PERIODS) if self.gnss is None \
+            else self.gnss.stale(3)
         if stale != self.ego_stale:
             self.ego_stale = stale
             self.ego_stale_episodes += int(stale)
@@ -74,11 +105,15 @@ class WorldProcess(RigProcess):
                 "min_distance_m": self.world.min_distance_m(), "collision": self.world.collision_with is not None}
 
     def report(self) -> dict:
-        return {"links": {"udp": self.udp.stats()}, "ego_stale_episodes": self.ego_stale_episodes,
-                **self.world.summary()}
+        links = {"udp": self.udp.stats()}
+        if self.gnss is not None:
+            links["gnss"] = self.gnss.stats()
+        return {"links": links, "ego_stale_episodes": self.ego_stale_episodes, **self.world.summary()}
 
     def close(self) -> None:
         self.udp.endpoint.shutdown()
+        if self.gnss is not None:
+            self.gnss.endpoint.shutdown()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,258 @@
+"""VVE mode set-up: a recorded GNSS trace plays the real vehicle (``rig up --vve --trace FILE``).
+
+The supervisor calls :func:`prepare_vve` before it starts the processes. It reads the trace (any
+format ``transport.gnss_trace.read_trace`` takes; damaged lines are counted and skipped), picks the
+segment to replay, fills in speed and course where the trace has none (as a receiver always
+reports them), and fixes the frame transformation once for the whole run, so that the replayer,
+the ECU and the world all use the same one:
+
+* the datum (the ENU origin) is the segment's first fix unless given;
+* the planar rigid transform maps the real start pose (first fix, and the heading the car then
+  drives off on) exactly onto the scenario's ego spawn pose, unless rotation and offset are given.
+
+The scenario is then made to happen on whatever path the recorded car took: the ego's route
+becomes the replayed path in the virtual frame, and every actor whose path crosses the original
+route is moved rigidly so that its conflict point lies on the replayed path at the same distance
+travelled from the start, crossing it at the same angle. Triggers stay relative to the ego's
+actual motion (time or distance to that point).
+
+Segment (``trace_start_s`` None): from the first fix at which the car moves at 80 % of the
+scenario's start speed (at least 1 m/s), for the scenario's duration. Times: GPST traces are
+turned into UTC with the leap seconds (18 s since 2017); the NMEA then carries UTC time of day.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from rig.errors import RigError
+from rig.scenario import ActorSpec, Scenario, Trigger
+from transport.gnss_trace import FixQuality, GnssFix, ReadStats, TimeBase, read_trace
+from virtual_env.actors import Polyline, crossing_point
+from virtual_env.frame_transform import FrameTransform, bearing_rad, geodetic_to_enu
+
+GPS_UTC_LEAP_S = 18.0          # GPST - UTC since 2017-01-01
+SECONDS_PER_DAY = 86_400.0
+START_SPEED_FRACTION = 0.8
+MIN_START_SPEED_MPS = 1.0
+HEADING_TRACK_M = 2.0          # start heading: bearing to the first fix this far away
+QUALITY_NAMES = {q.name.lower(): q for q in FixQuality}
+
+
+class VveError(RigError):
+    """A trace or a VVE option that cannot be used, with what was wrong."""
+
+
+@dataclass(frozen=True)
+class VveOptions:
+    trace: Path
+    trace_start_s: float | None = None       # seconds after the trace's first fix; None: auto
+    datum: tuple[float, float, float] | None = None   # lat, lon, h; None: the segment's first fix
+    rotation_rad: float | None = None        # with offset: an explicit map transform
+    offset_m: tuple[float, float] | None = None
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    min_quality: str = "rtk_fixed"           # below this the RTK fix counts as lost
+    fix_lost_timeout_s: float = 1.0          # lost for this long: the ECU goes to its safe state
+    vru_traces: tuple[Path, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.min_quality not in QUALITY_NAMES or self.min_quality == "none":
+            raise VveError(f"--gnss-min-quality must be one of {sorted(set(QUALITY_NAMES) - {'none'})}, "
+                           f"got {self.min_quality!r}")
+        if (self.rotation_rad is None) != (self.offset_m is None):
+            raise VveError("an explicit VVE transform needs both rotation and offset")
+        if not (math.isfinite(self.fix_lost_timeout_s) and self.fix_lost_timeout_s > 0):
+            raise VveError(f"the fix-lost timeout must be > 0 s, got {self.fix_lost_timeout_s}")
+
+
+def utc_fixes(fixes: list[GnssFix]) -> list[GnssFix]:
+    """Times as UTC time of day (GPST traces lose the leap seconds; week times become times of day)."""
+    out = []
+    for f in fixes:
+        t = f.t_s
+        if f.time_base in (TimeBase.GPST_TIME_OF_DAY, TimeBase.GPST_TIME_OF_WEEK):
+            t -= GPS_UTC_LEAP_S
+        out.append(replace(f, t_s=t % SECONDS_PER_DAY, time_base=TimeBase.UTC_TIME_OF_DAY))
+    return out
+
+
+def fill_motion(fixes: list[GnssFix]) -> list[GnssFix]:
+    """Speed and course over ground from the neighbouring fixes where the trace has none (central
+    differences on the tangent plane; one-sided at the ends)."""
+    if len(fixes) < 2 or all(f.speed_mps is not None and f.course_deg is not None for f in fixes):
+        return list(fixes)
+    lat = np.array([f.lat_deg for f in fixes])
+    lon = np.array([f.lon_deg for f in fixes])
+    t = np.array([f.t_s for f in fixes])
+    e, n, _ = geodetic_to_enu(lat, lon, np.zeros_like(lat), lat[0], lon[0], 0.0)
+    out = []
+    for i, f in enumerate(fixes):
+        a, b = max(i - 1, 0), min(i + 1, len(fixes) - 1)
+        dt = t[b] - t[a]
+        de, dn = e[b] - e[a], n[b] - n[a]
+        speed = math.hypot(de, dn) / dt if dt > 0 else 0.0
+        course = math.degrees(math.atan2(de, dn)) % 360.0
+        out.append(replace(f, speed_mps=f.speed_mps if f.speed_mps is not None else speed,
+                           course_deg=f.course_deg if f.course_deg is not None else course))
+    return out
+
+
+def load_trace(path: Path) -> tuple[list[GnssFix], ReadStats]:
+    path = Path(path)
+    if not path.is_file():
+        raise VveError(f"GNSS trace {path}: no such file")
+    try:
+        fixes, stats = read_trace(path)
+    except OSError as exc:
+        raise VveError(f"GNSS trace {path}: {exc}") from None
+    if len(fixes) < 2:
+        raise VveError(f"GNSS trace {path}: {len(fixes)} usable fixes (need 2 or more); reader counts: {stats}")
+    return fill_motion(utc_fixes(fixes)), stats
+
+
+def select_segment(fixes: list[GnssFix], trace_start_s: float | None, duration_s: float,
+                   start_speed_mps: float) -> list[GnssFix]:
+    t0 = fixes[0].t_s
+    if trace_start_s is None:
+        need = max(MIN_START_SPEED_MPS, START_SPEED_FRACTION * start_speed_mps)
+        start = next((i for i, f in enumerate(fixes) if (f.speed_mps or 0.0) >= need), None)
+        if start is None:
+            top = max(f.speed_mps or 0.0 for f in fixes)
+            raise VveError(f"the trace never moves at {need:.1f} m/s (its top speed is {top:.1f} m/s); "
+                           f"give --trace-start SECONDS")
+    else:
+        start = next((i for i, f in enumerate(fixes) if f.t_s - t0 >= trace_start_s - 1e-6), None)
+        if start is None:
+            raise VveError(f"--trace-start {trace_start_s} s is past the trace's end "
+                           f"({fixes[-1].t_s - t0:.1f} s)")
+    seg = [f for f in fixes[start:] if f.t_s - fixes[start].t_s <= duration_s + 1e-6]
+    if len(seg) < 2:
+        raise VveError("the selected trace segment holds fewer than 2 fixes")
+    return seg
+
+
+def start_heading_rad(seg: list[GnssFix]) -> float:
+    """The heading the car drives off on: its course if it is moving, else the bearing to the
+    first fix ``HEADING_TRACK_M`` away."""
+    f0 = seg[0]
+    if f0.heading_deg is not None:
+        return math.radians(f0.heading_deg)
+    if (f0.speed_mps or 0.0) >= MIN_START_SPEED_MPS and f0.course_deg is not None:
+        return math.radians(f0.course_deg)
+    for f in seg[1:]:
+        bearing, dist = bearing_rad(f0, f)
+        if dist >= HEADING_TRACK_M:
+            return bearing
+    raise VveError("the car does not move in the selected segment: no start heading")
+
+
+def make_transform(seg: list[GnssFix], heading0_rad: float, sc: Scenario, opts: VveOptions) -> FrameTransform:
+    f0 = seg[0]
+    datum = opts.datum or (f0.lat_deg, f0.lon_deg, f0.height_m or 0.0)
+    if opts.rotation_rad is not None:
+        return FrameTransform(*datum, opts.rotation_rad, opts.offset_m[0], opts.offset_m[1], opts.lever_arm_m)
+    e, n, _ = geodetic_to_enu(f0.lat_deg, f0.lon_deg, f0.height_m or 0.0, *datum)
+    st = sc.ego.start
+    return FrameTransform.from_start_pose(datum[0], datum[1], datum[2], (float(e), float(n)), heading0_rad,
+                                          st.x_m, st.y_m, st.yaw_rad, opts.lever_arm_m)
+
+
+def virtual_path(seg: list[GnssFix], transform: FrameTransform, heading0_rad: float) -> np.ndarray:
+    """(N, 4) [t_utc_tod, x, y, yaw] of every fix in the virtual frame, with the headings the
+    receivers choose (``virtual_env.gnss_pose``): the reference a VVE run is checked against."""
+    from virtual_env.gnss_pose import GnssPoseTracker
+    tracker = GnssPoseTracker(transform, seg[0].t_s, heading0_rad)
+    rows = []
+    for f in seg:
+        p = tracker.add_fix(f)
+        if p is not None:
+            rows.append((p.t_fix_s, p.x_m, p.y_m, p.yaw_rad))
+    return np.array(rows)
+
+
+def place_actors(sc: Scenario, path_xy: np.ndarray) -> tuple[tuple[ActorSpec, ...], list[dict]]:
+    """Move each actor whose path crosses the scenario's route so that its conflict point lies on
+    the replayed path at the same distance travelled from the start, at the same crossing angle."""
+    route = Polyline(sc.ego.route_m)
+    replayed = Polyline(tuple(map(tuple, path_xy)))
+    s_spawn = route.project(sc.ego.start.x_m, sc.ego.start.y_m)
+    actors, moved = [], []
+    for a in sc.actors:
+        cp = crossing_point(Polyline(a.path_m), route)
+        if cp is None:
+            actors.append(a)
+            continue
+        s_conf = route.project(*cp) - s_spawn
+        if not 0.0 <= s_conf <= replayed.length_m:
+            raise VveError(f"actor {a.actor_id}'s conflict point is {s_conf:.0f} m along the route but the "
+                           f"replayed path is {replayed.length_m:.0f} m long: choose another --trace-start")
+        _, _, yaw_route = route.at(route.project(*cp))
+        nx, ny, yaw_path = replayed.at(s_conf)
+        rot = yaw_path - yaw_route
+        c, s = math.cos(rot), math.sin(rot)
+
+        def move(p, cp=cp, c=c, s=s, nx=nx, ny=ny):
+            dx, dy = p[0] - cp[0], p[1] - cp[1]
+            return (nx + c * dx - s * dy, ny + s * dx + c * dy)
+        trig = a.trigger
+        if trig.point_m is not None:
+            trig = replace(trig, point_m=move(trig.point_m))
+        actors.append(replace(a, path_m=tuple(move(p) for p in a.path_m), trigger=trig))
+        moved.append({"actor_id": a.actor_id, "conflict_point_m": [round(nx, 3), round(ny, 3)],
+                      "distance_travelled_m": round(s_conf, 3), "rotation_rad": round(rot, 6)})
+    return tuple(actors), moved
+
+
+def prepare_vve(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, dict]:
+    """The scenario as the VVE run plays it, and ``options["vve"]`` for the run's config."""
+    fixes, stats = load_trace(opts.trace)
+    seg = select_segment(fixes, opts.trace_start_s, sc.end.duration_s, sc.ego.start_speed_mps)
+    heading0 = start_heading_rad(seg)
+    transform = make_transform(seg, heading0, sc, opts)
+    path = virtual_path(seg, transform, heading0)
+    # The ego's route is the replayed path (densified 1 Hz fixes are fine for the metrics)
+    route = tuple((float(x), float(y)) for x, y in path[:, 1:3])
+    sc_vve = replace(sc, ego=replace(sc.ego, route_m=route, start_speed_mps=float(seg[0].speed_mps or 0.0)))
+    actors, moved = place_actors(replace(sc, ego=replace(sc.ego, route_m=sc.ego.route_m)), path[:, 1:3])
+    sc_vve = replace(sc_vve, actors=actors)
+    t_first = fixes[0].t_s
+    rate_hz = 1.0 / float(np.median(np.diff([f.t_s for f in seg])))
+    skipped = {k: v for k, v in asdict(stats).items() if k not in ("lines", "fixes") and v}
+    say(f"VVE: trace {opts.trace} ({stats.fixes} fixes{', skipped ' + str(skipped) if skipped else ''}); "
+        f"replaying {seg[-1].t_s - seg[0].t_s:.0f} s from {seg[0].t_s - t_first:.0f} s in, "
+        f"{len(seg)} fixes at {rate_hz:.0f} Hz, {Polyline(route).length_m:.0f} m")
+    vve = {
+        "mode": "replay",
+        "trace": str(Path(opts.trace).resolve()),
+        "segment_start_s": seg[0].t_s - t_first,
+        "utc_tod_at_start_s": seg[0].t_s,
+        "rate_hz": rate_hz,
+        "start_heading_rad": heading0,
+        "transform": {"datum_lat_deg": transform.datum_lat_deg, "datum_lon_deg": transform.datum_lon_deg,
+                      "datum_h_m": transform.datum_h_m, "rotation_rad": transform.rotation_rad,
+                      "offset_x_m": transform.offset_x_m, "offset_y_m": transform.offset_y_m,
+                      "lever_arm_m": list(transform.lever_arm_m)},
+        "min_quality": opts.min_quality.upper(),
+        "fix_lost_timeout_s": opts.fix_lost_timeout_s,
+        "actors_moved": moved,
+        "trace_read": asdict(stats),
+    }
+    return sc_vve, vve
+
+
+def transform_from_options(vve: dict) -> FrameTransform:
+    t = vve["transform"]
+    return FrameTransform(t["datum_lat_deg"], t["datum_lon_deg"], t["datum_h_m"], t["rotation_rad"],
+                          t["offset_x_m"], t["offset_y_m"], tuple(t["lever_arm_m"]))
+
+
+def segment_fixes(vve: dict) -> list[GnssFix]:
+    """The fixes a run replays (re-read from the trace the config names)."""
+    fixes, _ = load_trace(Path(vve["trace"]))
+    t0 = fixes[0].t_s
+    start = vve["segment_start_s"]
+    first = next(i for i, f in enumerate(fixes) if f.t_s - t0 >= start - 1e-6)
+    return fixes[first:]

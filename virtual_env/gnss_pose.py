@@ -1,0 +1,107 @@
+"""The real vehicle's pose in the virtual world from its GNSS fixes (VVE mode; pure code, no I/O).
+
+Both the world (to place the ego among the virtual VRUs) and the ECU (to control the car in the
+frame of its route and of the object lists) turn each NMEA epoch into a virtual-world pose with the
+same :class:`~virtual_env.frame_transform.FrameTransform` (the run's, written into the config by the
+supervisor), so that they agree exactly.
+
+Per fix: heading by :func:`~virtual_env.frame_transform.select_heading` (true heading, else course
+over ground above 1 m/s, else the bearing from the previous fix; else the last heading, at first the
+run's start heading), then ``FrameTransform.to_virtual`` (lever arm included). Yaw rate and
+acceleration are differences between successive fixes. Between fixes the pose is extrapolated by
+the fix's age to the current time along the yaw at the fix's speed and yaw rate (a constant-turn
+arc); the age is the current UTC time of day (the run's start time of day plus the run time) minus
+the fix's UTC time, so a late datagram is carried forward by exactly its lateness.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from transport.gnss_trace import FixQuality, GnssFix
+from virtual_env.frame_transform import FrameTransform, select_heading, wrap_angle
+
+SECONDS_PER_DAY = 86_400.0
+MAX_EXTRAPOLATION_S = 2.0  # beyond this a fix is too old to carry forward: the pose is held
+
+
+@dataclass(frozen=True)
+class VirtualPose:
+    """A reference-point pose in the virtual map frame. ``t_fix_s`` UTC time of day of the fix it
+    comes from, ``age_s`` how far it was carried forward from that fix."""
+
+    t_fix_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+    yaw_rate_radps: float
+    accel_mps2: float
+    quality: FixQuality
+    heading_source: str
+    age_s: float = 0.0
+
+
+def tod_difference_s(later_s: float, earlier_s: float) -> float:
+    """``later - earlier`` for times of day, in [-12 h, 12 h) (across midnight)."""
+    return (later_s - earlier_s + SECONDS_PER_DAY / 2) % SECONDS_PER_DAY - SECONDS_PER_DAY / 2
+
+
+class GnssPoseTracker:
+    """Fixes in, virtual poses out (see the module docstring)."""
+
+    def __init__(self, transform: FrameTransform, utc_tod_at_start_s: float, start_heading_rad: float,
+                 min_course_speed_mps: float = 1.0) -> None:
+        self.transform = transform
+        self.utc_tod_at_start_s = utc_tod_at_start_s
+        self.min_course_speed_mps = min_course_speed_mps
+        self._heading = start_heading_rad
+        self._prev_fix: GnssFix | None = None
+        self.fix_pose: VirtualPose | None = None  # the pose at the latest fix, not carried forward
+        self.heading_sources: dict[str, int] = {}
+
+    def now_tod_s(self, t_run_s: float) -> float:
+        return (self.utc_tod_at_start_s + t_run_s) % SECONDS_PER_DAY
+
+    def add_fix(self, fix: GnssFix) -> VirtualPose | None:
+        """Take a new fix; returns its pose (at the fix time), or None for a repeated or older epoch."""
+        prev, prev_pose = self._prev_fix, self.fix_pose
+        if prev is not None and tod_difference_s(fix.t_s, prev.t_s) <= 0.0:
+            return None
+        est = select_heading(fix, prev, min_speed_mps=self.min_course_speed_mps)
+        if est.heading_rad is not None:
+            self._heading = est.heading_rad
+        self.heading_sources[est.source] = self.heading_sources.get(est.source, 0) + 1
+        h = 0.0 if fix.height_m is None else fix.height_m
+        x, y, yaw = self.transform.to_virtual(fix.lat_deg, fix.lon_deg, h, self._heading)
+        speed = fix.speed_mps
+        yaw_rate = accel = 0.0
+        if prev_pose is not None:
+            dt = tod_difference_s(fix.t_s, prev_pose.t_fix_s)
+            if speed is None:
+                speed = math.hypot(x - prev_pose.x_m, y - prev_pose.y_m) / dt
+            yaw_rate = wrap_angle(yaw - prev_pose.yaw_rad) / dt
+            accel = (speed - prev_pose.speed_mps) / dt
+        self._prev_fix = fix
+        self.fix_pose = VirtualPose(fix.t_s, x, y, yaw, speed or 0.0, yaw_rate, accel, fix.quality, est.source)
+        return self.fix_pose
+
+    def pose_at(self, t_run_s: float) -> VirtualPose | None:
+        """The latest fix's pose carried forward to run time ``t_run_s`` (None before any fix)."""
+        p = self.fix_pose
+        if p is None:
+            return None
+        age = tod_difference_s(self.now_tod_s(t_run_s), p.t_fix_s)
+        age = min(max(age, 0.0), MAX_EXTRAPOLATION_S)
+        if age == 0.0:
+            return p
+        d = p.speed_mps * age
+        dyaw = p.yaw_rate_radps * age
+        if abs(dyaw) < 1e-9:
+            dx, dy = d * math.cos(p.yaw_rad), d * math.sin(p.yaw_rad)
+        else:  # constant-turn arc
+            r = p.speed_mps / p.yaw_rate_radps
+            dx = r * (math.sin(p.yaw_rad + dyaw) - math.sin(p.yaw_rad))
+            dy = -r * (math.cos(p.yaw_rad + dyaw) - math.cos(p.yaw_rad))
+        return VirtualPose(p.t_fix_s, p.x_m + dx, p.y_m + dy, wrap_angle(p.yaw_rad + dyaw), p.speed_mps,
+                           p.yaw_rate_radps, p.accel_mps2, p.quality, p.heading_source, age)
