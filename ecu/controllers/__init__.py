@@ -41,6 +41,7 @@ REGISTRY: dict[str, dict[str, str]] = {
     },
     "safety": {
         "hocbf_qp": "ecu.controllers.hocbf_filter:HocbfSafetyFilter",
+        "hoclf_hocbf_qp": "ecu.controllers.hoclf_hocbf_qp:HoclfHocbfQp",
         "none": "ecu.controllers.hocbf_filter:PassThroughSafetyFilter",
     },
 }
