@@ -52,6 +52,21 @@ class PlantProcess(RigProcess):
         self.commands_rejected = 0
         self.watchdog = InputWatchdog(recover_frames=WATCHDOG_RECOVER_FRAMES)
         self.safe_brake_Nm = SAFE_DECEL_MPS2 * VehicleParams().mass_kg * VehicleParams().wheel_radius_m
+        self.rtk = self.gnss = None
+        vve = cfg.options.get("vve")
+        if vve and vve["mode"] == "closed_loop":  # the plant plays the real car, seen through its receiver
+            from plant.rtk_receiver import RtkNoiseModel, RtkReceiver
+            from rig.vve import transform_from_options
+            from transport.gnss_link import GnssSender
+            from transport.links import build_impairments
+            from transport.udp_link import UdpEndpoint
+            self.rtk = RtkReceiver(transform_from_options(vve), vve["utc_tod_at_start_s"],
+                                   RtkNoiseModel(**vve["noise"]), cfg.seed)
+            imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
+            self.gnss = GnssSender(
+                {dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
+                 for dest in ("ecu", "world")},
+                self.sent, self.record, {link[5:]: imp for link, imp in imps.items()})
 
     def _take_commands(self) -> None:
         st = self.can.latest.pop("SteeringCommand", None)
@@ -96,6 +111,13 @@ class PlantProcess(RigProcess):
                              "WheelSpeedRear": o["omega_rear_radps"]}, t_ns)
         send("VehiclePosition", {"PosX": o["x_m"], "PosY": o["y_m"]}, t_ns)
         send("VehicleHeading", {"Yaw": wrap_pi(o["yaw_rad"])}, t_ns)
+        if self.rtk is not None:
+            c, s = math.cos(o["yaw_rad"]), math.sin(o["yaw_rad"])
+            self.rtk.observe(t_s, o["x_m"], o["y_m"], 0.0, c * o["vx_mps"] - s * o["vy_mps"],
+                             s * o["vx_mps"] + c * o["vy_mps"])
+            for fix in self.rtk.due(t_s):
+                self.gnss.send(fix, t_ns)
+            self.gnss.pump(t_ns)
         self.record("/telemetry/plant", t_ns, {**{k: float(v) for k, v in o.items()},
                                                "steer_cmd_rad": self.cmd["steer"],
                                                "drive_torque_cmd_Nm": self.cmd["drive"],
@@ -103,12 +125,17 @@ class PlantProcess(RigProcess):
         return {"speed_mps": o["speed_mps"]}
 
     def report(self) -> dict:
-        return {"links": {"can": self.can.stats()}, "commands_applied": self.commands_applied,
+        links = {"can": self.can.stats()}
+        if self.gnss is not None:
+            links["gnss"] = self.gnss.stats()
+        return {"links": links, "commands_applied": self.commands_applied,
                 "commands_rejected": self.commands_rejected, "watchdog": self.watchdog.summary()}
 
     def close(self) -> None:
         self.fmu.close()
         self.can.shutdown()
+        if self.gnss is not None:
+            self.gnss.shutdown()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -41,21 +41,34 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 def vve_from_args(args: argparse.Namespace):
     """The ``--vve`` options (None without ``--vve``)."""
     if not args.vve:
+        if args.vru_trace:
+            raise ValueError("--vru-trace needs --vve")
         for opt in ("trace", "trace_start", "vve_datum", "vve_rotation_deg", "vve_offset", "lever_arm"):
             if getattr(args, opt) is not None:
                 raise ValueError(f"--{opt.replace('_', '-')} needs --vve")
+        if args.closed_loop:
+            raise ValueError("--closed-loop needs --vve")
         return None
     import math
     from rig.vve import VveOptions
-    if args.trace is None:
-        raise ValueError("--vve needs --trace FILE (a recorded GNSS trace: NMEA log, RTKLIB .pos or UBX)")
-    return VveOptions(
+    if args.trace is None and not args.closed_loop:
+        raise ValueError("--vve needs --trace FILE (a recorded GNSS trace: NMEA log, RTKLIB .pos or UBX) "
+                         "or --closed-loop")
+    return VveOptions(closed_loop=args.closed_loop, gnss_rate_hz=args.gnss_rate, gnss_latency_s=args.gnss_latency,
+                      gnss_noise_m=args.gnss_noise,
         trace=args.trace, trace_start_s=args.trace_start,
         datum=_floats(args.vve_datum, 3, "--vve-datum") if args.vve_datum else None,
         rotation_rad=None if args.vve_rotation_deg is None else math.radians(args.vve_rotation_deg),
         offset_m=_floats(args.vve_offset, 2, "--vve-offset") if args.vve_offset else None,
         lever_arm_m=_floats(args.lever_arm, 3, "--lever-arm") if args.lever_arm else (0.0, 0.0, 0.0),
-        min_quality=args.gnss_min_quality, fix_lost_timeout_s=args.fix_lost_timeout)
+        min_quality=args.gnss_min_quality, fix_lost_timeout_s=args.fix_lost_timeout,
+        vru_traces=tuple(_vru_trace(t) for t in args.vru_trace))
+
+
+def _vru_trace(text: str) -> tuple[Path, tuple[float, float] | None]:
+    """``FILE`` or ``FILE@X,Y`` (where the recording's first fix lands in the virtual world)."""
+    path, sep, at = text.rpartition("@") if "@" in text else (text, "", "")
+    return Path(path), (_floats(at, 2, "--vru-trace FILE@X,Y") if sep else None)
 
 
 def _rate_scale(text: str) -> int:
@@ -153,6 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
     v = u.add_argument_group("VVE mode (a recorded GNSS trace plays the real car)")
     v.add_argument("--vve", action="store_true", help="replay --trace as the real vehicle instead of the plant")
     v.add_argument("--trace", type=Path, default=None, help="NMEA log, RTKLIB .pos or u-blox UBX file")
+    v.add_argument("--closed-loop", action="store_true",
+                   help="no trace: the plant plays the car and an RTK receiver model streams its motion as NMEA")
+    v.add_argument("--gnss-rate", type=float, default=10.0, metavar="HZ", help="closed loop: epochs per second")
+    v.add_argument("--gnss-latency", type=float, default=0.05, metavar="S", help="closed loop: receiver latency")
+    v.add_argument("--gnss-noise", type=float, default=0.015, metavar="M",
+                   help="closed loop: white position noise per horizontal axis (plus a 1 cm slow bias)")
     v.add_argument("--trace-start", type=float, default=None, metavar="S",
                    help="start S seconds after the trace's first fix (default: when the car first moves "
                         "at 80 %% of the scenario's start speed)")
@@ -162,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--vve-offset", default=None, metavar="X,Y", help="explicit map offset [m]")
     v.add_argument("--lever-arm", default=None, metavar="X,Y,Z",
                    help="antenna position in the vehicle frame [m] (x forward, y left, z up)")
+    v.add_argument("--vru-trace", action="append", default=[], metavar="FILE[@X,Y]",
+                   help="a recorded pedestrian (GNSS trace) replayed into the world, through the run's "
+                        "frame transform, or with its first fix placed at X,Y (repeatable)")
     v.add_argument("--gnss-min-quality", default="rtk_fixed",
                    choices=["rtk_fixed", "rtk_float", "dgps", "single"],
                    help="below this the RTK fix counts as lost (default rtk_fixed)")

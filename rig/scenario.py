@@ -51,10 +51,19 @@ class Intersection:
 
 
 @dataclass(frozen=True)
+class Crosswalk:
+    """A marked pedestrian crossing: a strip from ``start`` to ``end`` (its centre line), ``width_m`` wide."""
+    start_m: tuple[float, float]
+    end_m: tuple[float, float]
+    width_m: float = 3.0
+
+
+@dataclass(frozen=True)
 class MapSpec:
     lanes: tuple[Lane, ...]
     intersections: tuple[Intersection, ...] = ()
     stop_signs: tuple[StopSign, ...] = ()
+    crosswalks: tuple[Crosswalk, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -86,6 +95,9 @@ class ActorSpec:
     start_speed_mps: float = 0.0
     accel_mps2: float = 2.0
     conflict_radius_m: float = 2.5
+    # A recorded actor (VVE --vru-trace): the time of each path point after the trigger [s]; the
+    # actor is where its recording was at that time, not driven by a speed profile.
+    path_times_s: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -221,7 +233,7 @@ class _Loader:
         head = self.get(doc, "", "scenario", dict)
         self.check_keys(head, "scenario", {"name", "title", "description", "seed"})
         m = self.get(doc, "", "map", dict)
-        self.check_keys(m, "map", {"lanes", "intersections", "stop_signs"})
+        self.check_keys(m, "map", {"lanes", "intersections", "stop_signs", "crosswalks"})
         lanes = []
         for i, lane in enumerate(self.get(m, "map", "lanes", list)):
             w = f"map.lanes[{i}]"
@@ -247,13 +259,21 @@ class _Loader:
                 self.fail(f"{w}.lane", f"no lane {lane_id!r}; lanes are {sorted(lane_ids)}")
             signs.append(StopSign(self.point(self.get(s, w, "position", list), f"{w}.position"),
                                   self.get(s, w, "facing_yaw_rad", float), lane_id))
+        walks = []
+        for i, c in enumerate(self.get(m, "map", "crosswalks", list, [])):
+            w = f"map.crosswalks[{i}]"
+            self.table(c, w)
+            self.check_keys(c, w, {"start", "end", "width_m"})
+            walks.append(Crosswalk(self.point(self.get(c, w, "start", list), f"{w}.start"),
+                                   self.point(self.get(c, w, "end", list), f"{w}.end"),
+                                   self.positive(self.get(c, w, "width_m", float, 3.0), f"{w}.width_m")))
         return Scenario(
             name=self.get(head, "scenario", "name", str),
             title=self.get(head, "scenario", "title", str),
             description=self.get(head, "scenario", "description", str, ""),
             path=self.path,
             seed=self.get(head, "scenario", "seed", int, 1),
-            map=MapSpec(tuple(lanes), tuple(inters), tuple(signs)),
+            map=MapSpec(tuple(lanes), tuple(inters), tuple(signs), tuple(walks)),
             ego=self.ego(self.get(doc, "", "ego", dict)),
             actors=tuple(self.actor(a, f"actors[{i}]") for i, a in enumerate(self.get(doc, "", "actors", list, []))),
             sensor=self.sensor(self.get(doc, "", "sensor", dict, {})),
@@ -364,13 +384,17 @@ class _Loader:
             name=d["name"], title=d["title"], description=d["description"], path=d["path"], seed=d["seed"],
             map=MapSpec(tuple(Lane(l["lane_id"], tup(l["centerline_m"]), l["width_m"]) for l in m["lanes"]),
                         tuple(Intersection(tuple(i["center_m"]), tuple(i["size_m"])) for i in m["intersections"]),
-                        tuple(StopSign(tuple(s["position_m"]), s["facing_yaw_rad"], s["lane_id"]) for s in m["stop_signs"])),
+                        tuple(StopSign(tuple(s["position_m"]), s["facing_yaw_rad"], s["lane_id"]) for s in m["stop_signs"]),
+                        tuple(Crosswalk(tuple(c["start_m"]), tuple(c["end_m"]), c["width_m"])
+                              for c in m.get("crosswalks", []))),
             ego=EgoSpec(Pose(**d["ego"]["start"]), d["ego"]["start_speed_mps"], tup(d["ego"]["route_m"]),
                         d["ego"]["speed_mps"], d["ego"]["length_m"], d["ego"]["width_m"]),
             actors=tuple(ActorSpec(a["actor_id"], a["kind"], tup(a["path_m"]), a["speed_mps"], a["length_m"],
                                    a["width_m"], Trigger(a["trigger"]["kind"], a["trigger"]["value"],
                                                          None if a["trigger"]["point_m"] is None else tuple(a["trigger"]["point_m"])),
-                                   a["start_speed_mps"], a["accel_mps2"], a["conflict_radius_m"]) for a in d["actors"]),
+                                   a["start_speed_mps"], a["accel_mps2"], a["conflict_radius_m"],
+                                   None if a.get("path_times_s") is None else tuple(a["path_times_s"]))
+                         for a in d["actors"]),
             sensor=SensorSpec(**d["sensor"]), end=EndSpec(**d["end"]),
             pass_criteria=PassCriteria(**d["pass_criteria"]), ecu=EcuSpec(**d["ecu"]))
 

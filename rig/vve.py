@@ -46,9 +46,13 @@ class VveError(RigError):
     """A trace or a VVE option that cannot be used, with what was wrong."""
 
 
+DEFAULT_DATUM = (40.0, -83.0, 220.0)  # a test lot; closed loop only needs some place on Earth
+CLOSED_LOOP_UTC_START_S = 12 * 3600.0
+
+
 @dataclass(frozen=True)
 class VveOptions:
-    trace: Path
+    trace: Path | None
     trace_start_s: float | None = None       # seconds after the trace's first fix; None: auto
     datum: tuple[float, float, float] | None = None   # lat, lon, h; None: the segment's first fix
     rotation_rad: float | None = None        # with offset: an explicit map transform
@@ -56,9 +60,17 @@ class VveOptions:
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     min_quality: str = "rtk_fixed"           # below this the RTK fix counts as lost
     fix_lost_timeout_s: float = 1.0          # lost for this long: the ECU goes to its safe state
-    vru_traces: tuple[Path, ...] = ()
+    # recorded pedestrians: (file, where its first fix lands in the virtual world, or None = the
+    # run's own transform, which needs the recording to lie near the datum)
+    vru_traces: tuple[tuple[Path, tuple[float, float] | None], ...] = ()
+    closed_loop: bool = False                # the plant plays the car, observed by an RTK receiver model
+    gnss_rate_hz: float = 10.0
+    gnss_latency_s: float = 0.05
+    gnss_noise_m: float = 0.015              # white position noise per horizontal axis
 
     def __post_init__(self) -> None:
+        if self.closed_loop == (self.trace is not None):
+            raise VveError("VVE needs either --trace FILE (replay) or --closed-loop, not both and not neither")
         if self.min_quality not in QUALITY_NAMES or self.min_quality == "none":
             raise VveError(f"--gnss-min-quality must be one of {sorted(set(QUALITY_NAMES) - {'none'})}, "
                            f"got {self.min_quality!r}")
@@ -206,8 +218,94 @@ def place_actors(sc: Scenario, path_xy: np.ndarray) -> tuple[tuple[ActorSpec, ..
     return tuple(actors), moved
 
 
+def _transform_dict(transform: FrameTransform) -> dict:
+    return {"datum_lat_deg": transform.datum_lat_deg, "datum_lon_deg": transform.datum_lon_deg,
+            "datum_h_m": transform.datum_h_m, "rotation_rad": transform.rotation_rad,
+            "offset_x_m": transform.offset_x_m, "offset_y_m": transform.offset_y_m,
+            "lever_arm_m": list(transform.lever_arm_m)}
+
+
+def prepare_closed_loop(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, dict]:
+    """Closed loop: the plant drives the scenario as usual, but the ECU and the world know the car
+    only through its emulated RTK receiver's NMEA. The real (ENU) frame is the map frame turned and
+    moved by the given transform (default: none) about the datum (default: ``DEFAULT_DATUM``)."""
+    from virtual_env.frame_transform import yaw_to_heading
+    from plant.rtk_receiver import RtkNoiseModel
+    datum = opts.datum or DEFAULT_DATUM
+    rot = opts.rotation_rad or 0.0
+    off = opts.offset_m or (0.0, 0.0)
+    transform = FrameTransform(*datum, rot, off[0], off[1], (0.0, 0.0, 0.0))
+    noise = RtkNoiseModel(rate_hz=opts.gnss_rate_hz, latency_s=opts.gnss_latency_s, sigma_h_m=opts.gnss_noise_m)
+    say(f"VVE closed loop: the plant's motion as RTK NMEA at {noise.rate_hz:g} Hz, {noise.latency_s * 1e3:.0f} ms "
+        f"latency, {noise.sigma_h_m * 100:.1f} cm + {noise.bias_sigma_m * 100:.1f} cm bias per axis; "
+        f"datum {datum[0]:.6f}, {datum[1]:.6f}")
+    _, _, yaw_enu = transform.map_to_enu(sc.ego.start.x_m, sc.ego.start.y_m, sc.ego.start.yaw_rad)
+    return sc, {"mode": "closed_loop", "utc_tod_at_start_s": CLOSED_LOOP_UTC_START_S,
+                "rate_hz": noise.rate_hz, "start_heading_rad": yaw_to_heading(yaw_enu),
+                "transform": _transform_dict(transform), "noise": asdict(noise),
+                "min_quality": opts.min_quality.upper(), "fix_lost_timeout_s": opts.fix_lost_timeout_s,
+                "actors_moved": [], "trace": None, "segment_start_s": 0.0}
+
+
+VRU_TRACE_MAX_DISTANCE_M = 1000.0
+VRU_START_SPEED_MPS = 0.5
+PEDESTRIAN_SIZE_M = (0.6, 0.6)
+
+
+def add_vru_traces(sc: Scenario, opts: VveOptions, transform: FrameTransform, say=print) -> tuple[Scenario, list]:
+    """Each ``--vru-trace`` becomes a recorded pedestrian (``virtual_env.actors.RecordedActor``),
+    from the moment its recording first moves at 0.5 m/s, started with the run. Its positions go
+    through the run's frame transform; with a landing point ``(x, y)`` its track (ENU about its
+    own first fix, turned by the transform's rotation) is moved rigidly to start there instead."""
+    actors, added = list(sc.actors), []
+    next_id = max([a.actor_id for a in actors], default=0) + 1
+    for path, at in opts.vru_traces:
+        fixes, stats = load_trace(path)
+        start = next((i for i, f in enumerate(fixes) if (f.speed_mps or 0.0) >= VRU_START_SPEED_MPS), None)
+        if start is None:
+            raise VveError(f"VRU trace {path}: the recording never moves at {VRU_START_SPEED_MPS} m/s")
+        seg = [f for f in fixes[max(start - 1, 0):] if f.t_s - fixes[start].t_s <= sc.end.duration_s + 1.0]
+        lat = np.array([f.lat_deg for f in seg])
+        lon = np.array([f.lon_deg for f in seg])
+        h = np.array([f.height_m or 0.0 for f in seg])
+        if at is None:
+            e0, n0, _ = geodetic_to_enu(lat[0], lon[0], h[0], transform.datum_lat_deg, transform.datum_lon_deg,
+                                        transform.datum_h_m)
+            if math.hypot(e0, n0) > VRU_TRACE_MAX_DISTANCE_M:
+                raise VveError(f"VRU trace {path} starts {math.hypot(e0, n0) / 1000:.1f} km from the run's datum: "
+                               f"not the same lot; place it with --vru-trace {path}@X,Y")
+            x, y, _ = transform.to_virtual(lat, lon, h, np.zeros_like(lat))
+        else:
+            e, n, _ = geodetic_to_enu(lat, lon, h, lat[0], lon[0], h[0])
+            c, s = math.cos(transform.rotation_rad), math.sin(transform.rotation_rad)
+            x, y = at[0] + c * e - s * n, at[1] + s * e + c * n
+        t = np.array([f.t_s for f in seg])
+        t = (t - t[0] + SECONDS_PER_DAY / 2) % SECONDS_PER_DAY - SECONDS_PER_DAY / 2
+        keep = np.concatenate(([True], np.diff(t) > 0))
+        pts = tuple((float(a), float(b)) for a, b in zip(np.asarray(x)[keep], np.asarray(y)[keep]))
+        spec = ActorSpec(next_id, "pedestrian", pts, float(np.median([f.speed_mps or 0.0 for f in seg])),
+                         PEDESTRIAN_SIZE_M[0], PEDESTRIAN_SIZE_M[1], Trigger("time", 0.0),
+                         path_times_s=tuple(float(v) for v in t[keep]))
+        actors.append(spec)
+        added.append({"actor_id": next_id, "trace": str(Path(path).resolve()), "fixes": len(pts),
+                      "landing_point_m": None if at is None else list(at), "first_point_m": list(pts[0])})
+        say(f"VVE: recorded pedestrian {next_id} from {path} ({len(pts)} fixes, {t[keep][-1]:.0f} s) "
+            f"starting at ({pts[0][0]:.1f}, {pts[0][1]:.1f})")
+        next_id += 1
+    return replace(sc, actors=tuple(actors)), added
+
+
 def prepare_vve(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, dict]:
     """The scenario as the VVE run plays it, and ``options["vve"]`` for the run's config."""
+    sc, vve = _prepare_ego(sc, opts, say)
+    if opts.vru_traces:
+        sc, vve["vru_traces"] = add_vru_traces(sc, opts, transform_from_options(vve), say)
+    return sc, vve
+
+
+def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, dict]:
+    if opts.closed_loop:
+        return prepare_closed_loop(sc, opts, say)
     fixes, stats = load_trace(opts.trace)
     seg = select_segment(fixes, opts.trace_start_s, sc.end.duration_s, sc.ego.start_speed_mps)
     heading0 = start_heading_rad(seg)
@@ -231,10 +329,7 @@ def prepare_vve(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, di
         "utc_tod_at_start_s": seg[0].t_s,
         "rate_hz": rate_hz,
         "start_heading_rad": heading0,
-        "transform": {"datum_lat_deg": transform.datum_lat_deg, "datum_lon_deg": transform.datum_lon_deg,
-                      "datum_h_m": transform.datum_h_m, "rotation_rad": transform.rotation_rad,
-                      "offset_x_m": transform.offset_x_m, "offset_y_m": transform.offset_y_m,
-                      "lever_arm_m": list(transform.lever_arm_m)},
+        "transform": _transform_dict(transform),
         "min_quality": opts.min_quality.upper(),
         "fix_lost_timeout_s": opts.fix_lost_timeout_s,
         "actors_moved": moved,

@@ -123,3 +123,53 @@ class ScriptedActor:
     def velocity(self) -> tuple[float, float]:
         _, _, yaw = self.pose()
         return self.speed_mps * math.cos(yaw), self.speed_mps * math.sin(yaw)
+
+
+class RecordedActor(ScriptedActor):
+    """An actor that replays a recording (VVE ``--vru-trace``): once triggered it is, at time tau
+    after the trigger, where the recording was at ``path_times_s`` = tau (linear between points);
+    its yaw is the direction it moves in (held while it stands), its speed the recording's."""
+
+    MIN_MOVE_M = 0.05  # below this between two points the yaw is held (GNSS noise while standing)
+
+    def __init__(self, spec: ActorSpec, ego_route: Polyline) -> None:
+        super().__init__(spec, ego_route)
+        self.t_rec = np.asarray(spec.path_times_s, dtype=float)
+        self.xy = np.asarray(spec.path_m, dtype=float)
+        if len(self.t_rec) != len(self.xy) or len(self.t_rec) < 2 or np.any(np.diff(self.t_rec) <= 0):
+            raise ValueError(f"actor {spec.actor_id}: path_times_s must rise and match the path's points")
+        step = np.diff(self.xy, axis=0)
+        yaws = np.arctan2(step[:, 1], step[:, 0])
+        moving = np.hypot(step[:, 0], step[:, 1]) >= self.MIN_MOVE_M
+        first = int(np.argmax(moving)) if moving.any() else 0
+        held = yaws[first]
+        self.seg_yaw = np.empty(len(yaws))
+        for i, (y, m) in enumerate(zip(yaws, moving)):
+            held = y if m else held
+            self.seg_yaw[i] = held
+        self.seg_speed = np.hypot(step[:, 0], step[:, 1]) / np.diff(self.t_rec)
+        self.tau_s = 0.0
+
+    def check_trigger(self, t_s: float, ego_x_m: float, ego_y_m: float, ego_speed_mps: float) -> bool:
+        fired = super().check_trigger(t_s, ego_x_m, ego_y_m, ego_speed_mps)
+        if fired:
+            self.speed_mps = float(self.seg_speed[0])
+        return fired
+
+    def step(self, dt_s: float) -> None:
+        if self.active:
+            self.tau_s += dt_s
+            i = min(int(np.searchsorted(self.t_rec, self.tau_s, side="right")) - 1, len(self.seg_speed) - 1)
+            self.speed_mps = float(self.seg_speed[i]) if self.tau_s < self.t_rec[-1] else 0.0
+
+    def pose(self) -> tuple[float, float, float]:
+        tau = min(max(self.tau_s, self.t_rec[0]), self.t_rec[-1])
+        i = min(int(np.searchsorted(self.t_rec, tau, side="right")) - 1, len(self.seg_yaw) - 1)
+        f = (tau - self.t_rec[i]) / (self.t_rec[i + 1] - self.t_rec[i])
+        x, y = self.xy[i] + f * (self.xy[i + 1] - self.xy[i])
+        return float(x), float(y), float(self.seg_yaw[i])
+
+
+def make_actor(spec: ActorSpec, ego_route: Polyline) -> ScriptedActor:
+    """A scripted actor, or a recorded one when the spec has ``path_times_s``."""
+    return RecordedActor(spec, ego_route) if spec.path_times_s is not None else ScriptedActor(spec, ego_route)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rig.scenario import Scenario
-from virtual_env.actors import Polyline, ScriptedActor
+from virtual_env.actors import Polyline, ScriptedActor, make_actor
 from virtual_env.geometry import Footprint, footprints_intersect
 from virtual_env.metrics import DiscZone, RunMetrics
 from virtual_env.sensor import Detection, VirtualSensor
@@ -42,7 +42,7 @@ class World:
         self.sc = scenario
         self.dt_s = dt_s
         self.route = Polyline(scenario.ego.route_m)
-        self.actors = [ScriptedActor(a, self.route) for a in scenario.actors]
+        self.actors = [make_actor(a, self.route) for a in scenario.actors]
         s = scenario.sensor
         self.sensor = VirtualSensor(range_m=s.range_m, fov_deg=s.fov_deg, mount_x_m=s.mount_x_m,
                                     rng=np.random.default_rng(seed))
