@@ -17,6 +17,22 @@ folder (default ``RUN_DIR/report/``):
   (the scenario's ``pass.min_distance_m``).
 * ``time_to_zone.png``: time to zone of the ego and of each VRU.
 
+A VVE replay run (``rig up --vve --trace FILE``: ``options.vve`` in config.json, a ``vve`` section in
+summary.json) gets three more figures and a "VVE" section on the page (table and figures), and
+``report.json`` a ``vve`` object (see :func:`vve_figures`); other runs' reports are unchanged:
+
+* ``vve_paths.png`` (the seed thesis's fig. 5.16): left the real path in the real world, the fixes
+  the car sent (``/gnss/world``) in local ENU about the run's datum; right the virtual path in the
+  virtual world, each fix as the world placed it (``/world/gnss_fix``) and the world's ego pose of
+  every tick, with the map, the actors and the footprints at the first intervention and at
+  contact; the start pose in both, the transform's rotation and offset written in.
+* ``vve_yaw.png`` (fig. 5.17): the real ENU yaw (``pi/2 - heading``, from the fixes' heading or
+  course) and the virtual yaw, unwrapped, and their difference at every fix: the constant rotation.
+* ``vve_reaction.png``: the ECU's acceleration command and the nominal one, the interventions
+  shaded, the time to collision to each VRU (``/telemetry/world`` ``vru<ID>_ttc_s``) on a second
+  axis, the TTC at the first intervention and the time left to contact; below, the quality of
+  every fix as sent and as placed, and the ``rtk_fix_lost`` / ``safe_state_*`` events.
+
 Every time plot shades the ticks on which the safety filter changed the nominal command
 (``/telemetry/ecu.safety_intervened``) and marks the key moments. With many VRUs only the
 ``MAX_VRUS_PLOTTED`` closest ones get a curve.
@@ -57,11 +73,14 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import numpy as np
 
 from rig.errors import RigError
+
+if TYPE_CHECKING:
+    from virtual_env.frame_transform import FrameTransform
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 MAX_VRUS_PLOTTED = 5          # the closest ones; more curves are unreadable
@@ -869,6 +888,635 @@ def plot_trajectories(view: RunView, out: Path) -> Path:
     return out
 
 
+# --- VVE runs: the recorded car in the virtual world (seed thesis figs. 5.16-5.17) -----------------
+#
+# A VVE replay run (``rig up --vve --trace FILE``, options["vve"] in config.json) gets three more
+# figures. The real path is the reference point in the local ENU frame about the run's datum,
+# from the fixes as the car's receiver sent them (/gnss/world: lat/lon/height, course, heading),
+# with the heading chosen as the receivers choose it (virtual_env.gnss_pose: true heading, else the
+# course over ground above 1 m/s, else the bearing from the previous fix, else the last one):
+#
+#     (e, n)  = geodetic2enu(lat, lon, h; datum) - R(psi) (lx, ly)       psi = pi/2 - heading
+#
+# The virtual path is each fix as the world placed it (/world/gnss_fix), x = R(theta) (e, n) + t,
+# yaw = psi + theta, and the world's ego pose of every tick (/telemetry/world ego_x_m/ego_y_m, yaw
+# from /udp/EgoState, the ECU's tracker of the same fixes). The transform is rigid, so the two paths
+# have the same length and the yaws differ by the constant theta: the report checks both.
+
+GNSS_REAL = "/gnss/world"         # the fixes as sent to the world: NMEA text and its decoded fields
+GNSS_VIRTUAL = "/world/gnss_fix"  # each fix as the world placed it in the virtual world
+VVE_EVENTS = ("rtk_fix_lost", "rtk_fix_regained", "safe_state_entered", "safe_state_recovered")
+QUALITY_COLORS = {"RTK_FIXED": "#2b8a3e", "RTK_FLOAT": "#f08c00"}
+LOW_QUALITY_COLOR = "#d62828"     # below RTK float: DGPS, single, none
+REAL_COLOR = "#7048e8"
+TTC_TOP_S = 10.0                  # the TTC axis ends here; larger TTCs are not a threat
+SAFE_STATE_SHADE = "#ffc9c9"
+VVE_PNGS = ("vve_paths.png", "vve_yaw.png", "vve_reaction.png")
+
+
+def _quality_color(q: str) -> str:
+    return QUALITY_COLORS.get(q, LOW_QUALITY_COLOR)
+
+
+@dataclass
+class FixTrack:
+    """Poses at the GNSS fixes: ``t_run_s`` the fix epoch in run time, ``t_utc_s`` its UTC time of
+    day, ``x_m``/``y_m`` (ENU east/north for the real path, map x/y for the virtual), ``yaw_rad``
+    unwrapped (counter-clockwise from +x), quality and heading source names;
+    ``t_rec_s`` when it was recorded (sent by the car, or placed by the world)."""
+    t_run_s: np.ndarray
+    t_utc_s: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    yaw_rad: np.ndarray
+    quality: list[str]
+    heading_source: list[str]
+    source: str
+    t_rec_s: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_run_s)
+
+
+def _path_length_m(x: np.ndarray, y: np.ndarray) -> float:
+    return float(np.sum(np.hypot(np.diff(x), np.diff(y)))) if len(x) > 1 else 0.0
+
+
+@dataclass
+class VveView:
+    options: dict                   # config.json's options.vve (trace, segment, transform)
+    summary: dict                   # summary.json's vve section ({} for a run that did not finish)
+    transform: FrameTransform       # the run's, from options.vve
+    real: FixTrack | None           # reference point in ENU about the datum; yaw = pi/2 - heading
+    virtual: FixTrack | None        # /world/gnss_fix, map frame
+    pairs: np.ndarray               # (k, 2) indices [real, virtual] of the same fix (by UTC time)
+    ego: Track | None               # the world's ego pose at every tick
+    ttc: dict[int, Series]          # /telemetry/world vru<ID>_ttc_s
+    accel: list[Series]             # nominal, command
+    safe_state: list[tuple[float, float]]
+    events: list[tuple[float, dict]]
+    first_intervention_t_s: float | None
+    contact_t_s: float | None
+    contact_tick_t_s: float | None  # the world tick of the collision event
+    contact_with: int | None
+    t_end_s: float
+
+
+def _vve_options(view: RunView) -> dict | None:
+    vve = (view.config.get("options") or {}).get("vve")
+    if isinstance(vve, dict) and vve.get("transform"):
+        return vve
+    s = (view.summary or {}).get("vve")
+    return s if isinstance(s, dict) and s.get("transform") else None
+
+
+def _real_fixes(rec: Recording, transform: FrameTransform, t0_utc_s: float | None, heading0_rad: float | None) -> FixTrack | None:
+    """/gnss/world as the real path (see the section comment); repeated or older epochs skipped, as
+    the receivers skip them."""
+    from transport.gnss_trace import FixQuality, GnssFix
+    from virtual_env.frame_transform import geodetic_to_enu, select_heading
+    from virtual_env.gnss_pose import tod_difference_s
+    fixes, sent_at = [], []
+    for t, m in rec.messages(GNSS_REAL):
+        try:
+            q = FixQuality[str(m.get("quality"))]
+            opt = lambda k: None if m.get(k) is None else float(m[k])
+            fix = GnssFix(float(m["t_s"]), float(m["lat_deg"]), float(m["lon_deg"]), opt("height_m"), q,
+                          opt("speed_mps"), opt("course_deg"), opt("heading_deg"))
+        except (KeyError, TypeError, ValueError):
+            continue
+        if fixes and tod_difference_s(fix.t_s, fixes[-1].t_s) <= 0.0:
+            continue
+        fixes.append(fix)
+        sent_at.append(t)
+    if not fixes:
+        return None
+    if t0_utc_s is None:   # no config: the first fix was sent at its epoch
+        t0_utc_s = fixes[0].t_s - sent_at[0]
+    heading = heading0_rad
+    headings, sources = [], []
+    prev = None
+    for f in fixes:
+        est = select_heading(f, prev, min_speed_mps=1.0)
+        if est.heading_rad is not None:
+            heading = est.heading_rad
+        headings.append(math.nan if heading is None else heading)
+        sources.append(est.source)
+        prev = f
+    hd = np.array(headings)
+    if np.isnan(hd).any() and np.isfinite(hd).any():   # no start heading given: the first one known
+        hd[np.isnan(hd)] = hd[np.isfinite(hd)][0]
+    psi = np.unwrap(math.pi / 2.0 - hd) if np.isfinite(hd).all() else math.pi / 2.0 - hd
+    lat = np.array([f.lat_deg for f in fixes])
+    lon = np.array([f.lon_deg for f in fixes])
+    h = np.array([transform.datum_h_m if f.height_m is None else f.height_m for f in fixes])
+    e, n, _ = geodetic_to_enu(lat, lon, h, transform.datum_lat_deg, transform.datum_lon_deg, transform.datum_h_m)
+    lx, ly = transform.lever_arm_m[0], transform.lever_arm_m[1]
+    c, s = np.cos(np.nan_to_num(psi)), np.sin(np.nan_to_num(psi))
+    e_r, n_r = np.asarray(e) - (c * lx - s * ly), np.asarray(n) - (s * lx + c * ly)
+    t_utc = np.array([f.t_s for f in fixes])
+    t_run = np.array([tod_difference_s(t, t0_utc_s) for t in t_utc])
+    return FixTrack(t_run, t_utc, e_r, n_r, psi, [f.quality.name for f in fixes], sources, GNSS_REAL,
+                    np.array(sent_at))
+
+
+def _virtual_fixes(rec: Recording, t0_utc_s: float | None) -> FixTrack | None:
+    from virtual_env.gnss_pose import tod_difference_s
+    rows = []
+    for t, m in rec.messages(GNSS_VIRTUAL):
+        vals = [_number(m.get(k)) for k in ("t_fix_utc_s", "x_m", "y_m", "yaw_rad")]
+        if all(math.isfinite(v) for v in vals):
+            rows.append((t, *vals, str(m.get("quality", "?")), str(m.get("heading_source", "?"))))
+    if not rows:
+        return None
+    if t0_utc_s is None:
+        t0_utc_s = rows[0][1] - rows[0][0]
+    t_utc = np.array([r[1] for r in rows])
+    return FixTrack(np.array([tod_difference_s(t, t0_utc_s) for t in t_utc]), t_utc,
+                    np.array([r[2] for r in rows]), np.array([r[3] for r in rows]),
+                    np.unwrap(np.array([r[4] for r in rows])), [r[5] for r in rows], [r[6] for r in rows],
+                    GNSS_VIRTUAL, np.array([r[0] for r in rows]))
+
+
+def _world_ego_track(rec: Recording) -> Track | None:
+    """The world's ego pose per tick: x/y from /telemetry/world, yaw from /udp/EgoState at the same
+    time (in VVE mode the world and the ECU track the same fixes with the same code)."""
+    rows = [(t, _number(m.get("ego_x_m")), _number(m.get("ego_y_m")), _number(m.get("ego_speed_mps")))
+            for t, m in rec.messages(WORLD)]
+    rows = [r for r in rows if math.isfinite(r[1]) and math.isfinite(r[2])]
+    yaw_rows = [(t, _number(m.get("yaw_rad"))) for t, m in rec.messages("/udp/EgoState")]
+    yaw_rows = [r for r in yaw_rows if math.isfinite(r[1])]
+    if not rows or not yaw_rows:
+        return None
+    a = np.array(rows, dtype=float)
+    ty = np.array(yaw_rows, dtype=float)
+    yaw = np.interp(a[:, 0], ty[:, 0], np.unwrap(ty[:, 1]))
+    return Track(a[:, 0], a[:, 1], a[:, 2], yaw, a[:, 3], source=f"{WORLD} ego_x_m/ego_y_m, /udp/EgoState yaw_rad")
+
+
+def load_vve(view: RunView) -> VveView | None:
+    """The VVE part of a run, or None for a run that is not a VVE run."""
+    opts = _vve_options(view)
+    if opts is None:
+        return None
+    from rig.vve import transform_from_options
+    rec = view.recording
+    transform = transform_from_options(opts)
+    t0 = _number(opts.get("utc_tod_at_start_s"))
+    t0 = t0 if math.isfinite(t0) else None
+    h0 = _number(opts.get("start_heading_rad"))
+    real = _real_fixes(rec, transform, t0, h0 if math.isfinite(h0) else None)
+    virtual = _virtual_fixes(rec, t0)
+    pairs = np.zeros((0, 2), dtype=int)
+    if real is not None and virtual is not None:
+        at = {round(float(t), 3): k for k, t in enumerate(virtual.t_utc_s)}
+        pairs = np.array([(i, at[round(float(t), 3)]) for i, t in enumerate(real.t_utc_s)
+                          if round(float(t), 3) in at], dtype=int).reshape(-1, 2)
+    msgs = rec.messages(WORLD)
+    keys = set().union(*(d.keys() for _, d in msgs)) if msgs else set()
+    ttc = {}
+    for vid in sorted(int(m.group(1)) for m in (re.fullmatch(r"vru(\d+)_ttc_s", k) for k in keys) if m):
+        s = _series(rec, f"VRU {vid}", ((WORLD, f"vru{vid}_ttc_s"),))
+        if s is not None:
+            ttc[vid] = s
+    vs = (view.summary or {}).get("vve") or {}
+    first = _number(vs.get("first_intervention_t_s"))
+    if not math.isfinite(first):
+        first = next((m.t_s for m in view.moments if m.key == "first_intervention"), math.nan)
+    collision = next(((t, e) for t, e in view.events if e.get("event") == "collision"), None)
+    contact = _number(vs.get("contact_t_s"))
+    if not math.isfinite(contact) and collision is not None:
+        contact = _number((collision[1].get("detail") or {}).get("t_s"))
+        if not math.isfinite(contact):
+            contact = collision[0]
+    with_id = (collision[1].get("detail") or {}).get("actor_id") if collision is not None else None
+    safe = _series(rec, "ECU safe state", (("/telemetry/ecu", "safe_state"),))
+    return VveView(options=opts, summary=vs, transform=transform, real=real, virtual=virtual, pairs=pairs,
+                   ego=_world_ego_track(rec), ttc=ttc,
+                   accel=[s for s in view.acceleration if not s.label.startswith("actual")],
+                   safe_state=_intervals(safe),
+                   events=[(t, e) for t, e in view.events if e.get("event") in VVE_EVENTS],
+                   first_intervention_t_s=first if math.isfinite(first) else None,
+                   contact_t_s=contact if math.isfinite(contact) else None,
+                   contact_tick_t_s=None if collision is None else float(collision[0]),
+                   contact_with=with_id if isinstance(with_id, int) else None, t_end_s=rec.t_end_s)
+
+
+def _sample_at(s: Series, t_s: float, tol_s: float = 0.006) -> float | None:
+    """The value of the sample recorded at ``t_s`` (the nearest within ``tol_s``), None if there is none."""
+    if len(s.t_s) == 0:
+        return None
+    k = int(np.argmin(np.abs(s.t_s - t_s)))
+    if abs(s.t_s[k] - t_s) > tol_s or not math.isfinite(s.v[k]):
+        return None
+    return float(s.v[k])
+
+
+def _counts(names: Iterable[str]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for n in names:
+        out[n] = out.get(n, 0) + 1
+    return out
+
+
+def vve_figures(view: RunView, vv: VveView) -> dict:
+    """The VVE numbers of report.json (``vve``) and of the page's VVE table."""
+    t = vv.transform
+    first, contact = vv.first_intervention_t_s, vv.contact_t_s
+    ttc_by_vru = {vid: (None if first is None else _sample_at(s, first)) for vid, s in vv.ttc.items()}
+    finite = {vid: v for vid, v in ttc_by_vru.items() if v is not None}
+    # the VRU the ECU reacted to: the one it is about to meet, else the one with the shortest TTC
+    vid = vv.contact_with if vv.contact_with in finite else min(finite, key=finite.get, default=None)
+    acc = {s.label.split()[0]: s for s in vv.accel}
+    at_first = lambda label: None if first is None or label not in acc else _sample_at(acc[label], first)
+    cmd = acc.get("command")
+    out = {
+        "mode": vv.options.get("mode", vv.summary.get("mode")),
+        "trace": vv.options.get("trace", vv.summary.get("trace")),
+        "segment_start_s": vv.options.get("segment_start_s", vv.summary.get("segment_start_s")),
+        "utc_tod_at_start_s": vv.options.get("utc_tod_at_start_s"),
+        "transform": {"datum_lat_deg": t.datum_lat_deg, "datum_lon_deg": t.datum_lon_deg, "datum_h_m": t.datum_h_m,
+                      "rotation_rad": t.rotation_rad, "rotation_deg": math.degrees(t.rotation_rad),
+                      "offset_x_m": t.offset_x_m, "offset_y_m": t.offset_y_m, "lever_arm_m": list(t.lever_arm_m)},
+        "actors_moved": vv.options.get("actors_moved", vv.summary.get("actors_moved")),
+        "fixes_sent": len(vv.real) if vv.real is not None else 0,
+        "fixes_placed": len(vv.virtual) if vv.virtual is not None else 0,
+        "quality_sent": _counts(vv.real.quality) if vv.real is not None else {},
+        "quality_placed": _counts(vv.virtual.quality) if vv.virtual is not None else {},
+        "heading_sources": _counts(vv.virtual.heading_source) if vv.virtual is not None else {},
+        "first_intervention_t_s": first,
+        "contact_t_s": contact,
+        "contact_with": vv.contact_with,
+        "time_before_contact_s": None if first is None or contact is None else contact - first,
+        "ttc_vru_id": vid,
+        "ttc_at_first_intervention_s": None if vid is None else finite[vid],
+        "ttc_at_first_intervention_by_vru_s": {str(k): v for k, v in ttc_by_vru.items()},
+        "min_ttc_s": {str(k): (float(np.nanmin(s.v)) if np.isfinite(s.v).any() else None) for k, s in vv.ttc.items()},
+        "accel_cmd_at_first_intervention_mps2": at_first("command"),
+        "accel_nominal_at_first_intervention_mps2": at_first("nominal"),
+        "min_accel_cmd_mps2": float(np.nanmin(cmd.v)) if cmd is not None and np.isfinite(cmd.v).any() else None,
+        "events": [{"t_s": t_ev, "event": e.get("event"), "detail": e.get("detail", {})} for t_ev, e in vv.events],
+        "finding": vv.summary.get("finding"),
+    }
+    if len(vv.pairs) >= 2:
+        r, v = vv.real, vv.virtual
+        ir, iv = vv.pairs[:, 0], vv.pairs[:, 1]
+        lr, lv = _path_length_m(r.x_m[ir], r.y_m[ir]), _path_length_m(v.x_m[iv], v.y_m[iv])
+        d = v.yaw_rad[iv] - r.yaw_rad[ir]
+        rot = t.rotation_rad
+        d = rot + (d - rot + math.pi) % (2.0 * math.pi) - math.pi   # the same turn, whatever the unwrapping
+        dev = np.degrees(np.abs(d - rot))
+        out.update({
+            "fixes_paired": len(vv.pairs),
+            "real_path_length_m": lr, "virtual_path_length_m": lv,
+            "path_length_difference_pct": 100.0 * abs(lv - lr) / lr if lr > 0 else None,
+            "yaw_difference_mean_deg": float(np.degrees(np.nanmean(d))),
+            "yaw_difference_max_deviation_deg": float(np.nanmax(dev)) if np.isfinite(dev).any() else None,
+        })
+    return out
+
+
+def _square_limits(x: np.ndarray, y: np.ndarray, margin_m: float, min_ratio: float = 0.45):
+    """Axis limits around the points, the shorter side at least ``min_ratio`` of the longer."""
+    lo = np.array([np.nanmin(x), np.nanmin(y)]) - margin_m
+    hi = np.array([np.nanmax(x), np.nanmax(y)]) + margin_m
+    span = hi - lo
+    need = min_ratio * span.max()
+    for k in (0, 1):
+        if span[k] < need:
+            pad = (need - span[k]) / 2.0
+            lo[k], hi[k] = lo[k] - pad, hi[k] + pad
+    return (lo[0], hi[0]), (lo[1], hi[1])
+
+
+def _start_arrow(ax, x: float, y: float, yaw: float, color: str, label: str, length_m: float = 6.0) -> None:
+    ax.annotate("", (x + length_m * math.cos(yaw), y + length_m * math.sin(yaw)), (x, y),
+                arrowprops=dict(arrowstyle="-|>", color=color, lw=1.8), zorder=8)
+    ax.plot(x, y, "o", ms=7, mfc="white", mec=color, mew=2.0, zorder=8.5, label=label)
+
+
+def _fix_markers(ax, tr: FixTrack, z: float = 5.0) -> None:
+    colors = [_quality_color(q) for q in tr.quality]
+    ax.scatter(tr.x_m, tr.y_m, s=22, c=colors, edgecolors="white", linewidths=0.6, zorder=z)
+
+
+def _tick_index(track: Track, t_s: float) -> int:
+    """The sample recorded at the tick ``t_s`` (the latest at or before it)."""
+    return int(np.clip(np.searchsorted(track.t_s, t_s + 1e-6, side="right") - 1, 0, len(track.t_s) - 1))
+
+
+def plot_vve_paths(view: RunView, vv: VveView, out: Path) -> Path:
+    """Fig. 5.16: left the real path in the real world (ENU about the datum), right the virtual path
+    in the virtual world with the map, the actors and the footprints at the first intervention and
+    at contact."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    fig = _figure(14.0, 6.8)
+    ax_r, ax_v = fig.subplots(1, 2, width_ratios=[1.0, 1.0])
+    t = vv.transform
+    fx = vve_figures(view, vv)
+    # left: the real world
+    r = vv.real
+    if r is None or len(r) == 0:
+        _no_data(ax_r, f"no GNSS fixes ({GNSS_REAL}) in this recording")
+    else:
+        ax_r.plot(r.x_m, r.y_m, color=REAL_COLOR, lw=1.8, zorder=3)
+        _fix_markers(ax_r, r)
+        _start_arrow(ax_r, r.x_m[0], r.y_m[0], r.yaw_rad[0], REAL_COLOR, "start")
+        ax_r.plot(0.0, 0.0, "+", color="#222222", ms=12, mew=1.5, zorder=9)
+        ax_r.annotate(f"datum {t.datum_lat_deg:.7f}, {t.datum_lon_deg:.7f}, {t.datum_h_m:.1f} m", (0.0, 0.0),
+                      xytext=(6, -14), textcoords="offset points", fontsize=7, color="#222222")
+        ax_r.annotate(f"{r.t_run_s[-1]:.1f} s", (r.x_m[-1], r.y_m[-1]), xytext=(4, 6), textcoords="offset points",
+                      fontsize=7, color=REAL_COLOR)
+        (x0, x1), (y0, y1) = _square_limits(np.r_[r.x_m, 0.0], np.r_[r.y_m, 0.0], 6.0, min_ratio=0.6)
+        ax_r.set_xlim(x0, x1)
+        ax_r.set_ylim(y0, y1)
+        if "real_path_length_m" in fx:
+            ax_r.text(0.02, 0.02, f"{len(r)} fixes, path {fx['real_path_length_m']:.2f} m", transform=ax_r.transAxes,
+                      fontsize=8, color=REAL_COLOR, bbox=dict(fc="white", ec="none", alpha=0.85))
+    ax_r.set_aspect("equal", adjustable="box")
+    ax_r.set_xlabel("east [m]")
+    ax_r.set_ylabel("north [m]")
+    ax_r.grid(True, alpha=0.25)
+    ax_r.set_title("real world: the recorded path (local ENU about the datum)", fontsize=10)
+
+    # right: the virtual world
+    _draw_map(ax_v, view)
+    v, ego = vv.virtual, vv.ego
+    pts_x, pts_y = [], []
+    if ego is not None:
+        ax_v.plot(ego.x_m, ego.y_m, color=COLORS["ego"], lw=1.8, zorder=3)
+        pts_x.append(ego.x_m)
+        pts_y.append(ego.y_m)
+    if v is not None and len(v):
+        ax_v.plot(v.x_m, v.y_m, color=COLORS["ego"], lw=0.8, ls="--", alpha=0.8, zorder=3.2)
+        _fix_markers(ax_v, v)
+        pts_x.append(v.x_m)
+        pts_y.append(v.y_m)
+        _start_arrow(ax_v, v.x_m[0], v.y_m[0], v.yaw_rad[0], COLORS["ego"], "start")
+    for a in view.actors.values():
+        ax_v.plot(a.track.x_m, a.track.y_m, color=COLORS.get(a.kind, "#555555"), lw=1.4, zorder=2)
+        pts_x.append(a.track.x_m)
+        pts_y.append(a.track.y_m)
+    moments = [(key, ts, label) for key, ts, label in
+               (("first_intervention", vv.first_intervention_t_s, "first intervention"),
+                ("collision", vv.contact_tick_t_s, "contact")) if ts is not None]
+    for key, ts, label in moments:
+        color = MOMENT_STYLE[key]
+        if ego is not None:
+            j = _tick_index(ego, ts)
+            corners = _rect(ego.x_m[j], ego.y_m[j], ego.yaw_rad[j], *view.ego_size_m)
+            _draw_footprint(ax_v, corners, color, True, 6)
+            ax_v.annotate(f"{label} {ts:.2f} s", corners.max(axis=0), xytext=(4, -4), textcoords="offset points",
+                          fontsize=7, color=color, zorder=9)
+        for a in view.actors.values():
+            k = _tick_index(a.track, ts)
+            _draw_footprint(ax_v, _rect(a.track.x_m[k], a.track.y_m[k], a.track.yaw_rad[k], a.length_m, a.width_m),
+                            color, False, 6.5)
+    if pts_x:
+        (x0, x1), (y0, y1) = _square_limits(np.concatenate(pts_x), np.concatenate(pts_y), 8.0, min_ratio=0.8)
+        ax_v.set_xlim(x0, x1)
+        ax_v.set_ylim(y0, y1)
+    else:
+        _no_data(ax_v, f"no virtual ego pose ({GNSS_VIRTUAL}, {WORLD}) in this recording")
+    text = (f"x = R(θ)·(e, n) + t,  yaw = ψ + θ\nθ = {math.degrees(t.rotation_rad):.2f}° ({t.rotation_rad:.4f} rad)\n"
+            f"t = ({t.offset_x_m:.2f}, {t.offset_y_m:.2f}) m")
+    if any(t.lever_arm_m):
+        text += f"\nlever arm {tuple(round(c, 3) for c in t.lever_arm_m)} m"
+    if "virtual_path_length_m" in fx:
+        text += (f"\npath at the fixes {fx['virtual_path_length_m']:.2f} m "
+                 f"(real {fx['real_path_length_m']:.2f} m)")
+    ax_v.text(0.02, 0.02, text, transform=ax_v.transAxes, fontsize=8, va="bottom", ha="left", zorder=10,
+              bbox=dict(fc="white", ec="#bbbbbb", alpha=0.92))
+    ax_v.set_aspect("equal", adjustable="box")
+    ax_v.set_xlabel("x (east) [m]")
+    ax_v.set_ylabel("y (north) [m]")
+    ax_v.grid(True, alpha=0.25)
+    ax_v.set_title("virtual world: the same path after the rigid transform", fontsize=10)
+
+    handles = [Line2D([], [], color=REAL_COLOR, lw=1.8, label=f"real path ({GNSS_REAL})"),
+               Line2D([], [], color=COLORS["ego"], lw=1.8, label="virtual ego, every tick"),
+               Line2D([], [], color=COLORS["ego"], lw=0.8, ls="--", label=f"virtual ego at the fixes ({GNSS_VIRTUAL})")]
+    qualities = sorted({*(r.quality if r is not None else ()), *(v.quality if v is not None else ())},
+                       key=lambda q: (q not in QUALITY_COLORS, q))
+    handles += [Line2D([], [], marker="o", ls="none", color=_quality_color(q), label=f"fix {q}") for q in qualities]
+    handles.append(Line2D([], [], marker="o", ls="none", mfc="white", mec="#444444", mew=2, label="start pose"))
+    for kind in sorted({a.kind for a in view.actors.values()}):
+        handles.append(Line2D([], [], color=COLORS.get(kind, "#555555"), lw=1.4, label=kind))
+    if (view.scenario.get("map") or {}).get("stop_signs"):
+        handles.append(Line2D([], [], marker="8", color="#c92a2a", ls="none", label="stop sign"))
+    if (view.scenario.get("ego") or {}).get("route_m"):
+        handles.append(Line2D([], [], color=COLORS["ego"], lw=0.8, ls=":", label="ego route (the replayed path)"))
+    handles += [Patch(fc=MOMENT_STYLE[key], ec=MOMENT_STYLE[key], alpha=0.6, label=f"footprints at the {label}, {ts:.2f} s")
+                for key, ts, label in moments]
+    fig.legend(handles=handles, loc="outside lower center", ncols=4, fontsize=7, frameon=False)
+    fig.suptitle(_title(view, "VVE: real path and virtual path"), fontsize=11)
+    fig.savefig(out)
+    return out
+
+
+def _mark_vve_times(ax, vv: VveView, labels: bool = True) -> None:
+    for key, ts, label in (("first_intervention", vv.first_intervention_t_s, "first intervention"),
+                           ("collision", vv.contact_t_s, "contact")):
+        if ts is None:
+            continue
+        ax.axvline(ts, color=MOMENT_STYLE[key], lw=1.1, ls="--", zorder=1)
+        if labels:
+            ax.annotate(label, (ts, 1.0), xycoords=("data", "axes fraction"), xytext=(2, -2),
+                        textcoords="offset points", rotation=90, va="top", ha="left", fontsize=7,
+                        color=MOMENT_STYLE[key])
+
+
+def plot_vve_yaw(view: RunView, vv: VveView, out: Path) -> Path:
+    """Fig. 5.17: the real ENU yaw (pi/2 - heading) and the virtual yaw, unwrapped, and their difference."""
+    fig = _figure(9.5, 6.0)
+    ax, ax_d = fig.subplots(2, 1, sharex=True, height_ratios=[1.6, 1.0])
+    r, v, ego = vv.real, vv.virtual, vv.ego
+    rot_deg = math.degrees(vv.transform.rotation_rad)
+    if r is None and v is None:
+        _no_data(ax, "no GNSS fixes in this recording")
+    deg = np.degrees
+    if r is not None:
+        ax.plot(r.t_run_s, deg(r.yaw_rad), "o-", color=REAL_COLOR, lw=1.6, ms=4,
+                label="real: ENU yaw = 90° - heading (course/heading of /gnss/world)")
+        ax.plot(r.t_run_s, deg(r.yaw_rad) + rot_deg, ":", color=REAL_COLOR, lw=1.2,
+                label=f"real + θ ({rot_deg:.2f}°)")
+    if ego is not None:
+        yaw = ego.yaw_rad
+        if v is not None:   # unwrapped onto the same turn as the yaws at the fixes
+            turns = np.round((np.interp(v.t_run_s[0], ego.t_s, yaw) - v.yaw_rad[0]) / (2 * math.pi))
+            yaw = yaw - 2 * math.pi * turns
+        ax.plot(ego.t_s, deg(yaw), color=COLORS["ego"], lw=1.0, alpha=0.8, label="virtual ego yaw, every tick (/udp/EgoState)")
+    if v is not None:
+        ax.plot(v.t_run_s, deg(v.yaw_rad), "s", color=COLORS["ego"], ms=5, mfc="none", mew=1.4,
+                label=f"virtual yaw at the fixes ({GNSS_VIRTUAL})")
+    ax.set_ylabel("yaw [deg] (unwrapped)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="center right")
+    ax.set_title(_title(view, "VVE: yaw angle history, real and virtual"), fontsize=10)
+    fx = vve_figures(view, vv)
+    if len(vv.pairs):
+        ir, iv = vv.pairs[:, 0], vv.pairs[:, 1]
+        d = v.yaw_rad[iv] - r.yaw_rad[ir]
+        d = vv.transform.rotation_rad + (d - vv.transform.rotation_rad + math.pi) % (2 * math.pi) - math.pi
+        ax_d.plot(v.t_run_s[iv], deg(d), "o-", color="#495057", lw=1.2, ms=4, label="virtual - real, at each fix")
+        ax_d.axhline(rot_deg, color="#d9480f", lw=1.0, ls="--", label=f"transform rotation θ = {rot_deg:.3f}°")
+        dev = fx.get("yaw_difference_max_deviation_deg") or 0.0
+        half = max(0.25, 2.0 * dev)
+        ax_d.set_ylim(rot_deg - half, rot_deg + half)
+        ax_d.text(0.01, 0.05, f"mean {fx['yaw_difference_mean_deg']:.3f}°, largest deviation from θ {dev:.4f}°",
+                  transform=ax_d.transAxes, fontsize=8, bbox=dict(fc="white", ec="none", alpha=0.85))
+        ax_d.legend(fontsize=7, loc="upper right")
+    else:
+        _no_data(ax_d, "no fix both sent and placed")
+    for a in (ax, ax_d):
+        _mark_vve_times(a, vv, labels=a is ax)
+    ax_d.set_ylabel("difference [deg]")
+    ax_d.set_xlabel("time [s] (fix epochs in run time)")
+    ax_d.grid(True, alpha=0.3)
+    ax_d.set_xlim(0.0, max(vv.t_end_s, 1.0))
+    fig.savefig(out)
+    return out
+
+
+def plot_vve_reaction(view: RunView, vv: VveView, out: Path) -> Path:
+    """When the ECU first braked against the time to collision, with the fix qualities and the
+    RTK-fix and safe-state events."""
+    from matplotlib.lines import Line2D
+    fig = _figure(10.0, 5.6)
+    ax, ax_q = fig.subplots(2, 1, sharex=True, height_ratios=[3.4, 1.0])
+    fx = vve_figures(view, vv)
+    for k, (a, b) in enumerate(view.interventions):
+        ax.axvspan(a, b, color=INTERVENTION_SHADE, alpha=0.6, lw=0, zorder=0,
+                   label="safety filter intervening" if k == 0 else None)
+    for k, (a, b) in enumerate(vv.safe_state):
+        for axis in (ax, ax_q):
+            axis.axvspan(a, b, fc=SAFE_STATE_SHADE, ec="#c92a2a", hatch="//", alpha=0.5, lw=0, zorder=0,
+                         label="ECU safe state" if k == 0 and axis is ax else None)
+    if not vv.accel:
+        _no_data(ax, "no ECU acceleration command in this recording")
+    for s in vv.accel:
+        ax.plot(s.t_s, s.v, label=f"{s.label}  [{s.source}]", **_signal_style(s.label))
+    ax.set_ylabel("acceleration [m/s^2]")
+    ax.grid(True, alpha=0.3)
+    ax2 = ax.twinx()
+    ranked = sorted(vv.ttc.items(), key=lambda kv: np.nanmin(kv[1].v) if np.isfinite(kv[1].v).any() else math.inf)
+    for vid, s in ranked[:MAX_VRUS_PLOTTED]:
+        kind = view.actors[vid].kind if vid in view.actors else "VRU"
+        ax2.plot(s.t_s, s.v, color=COLORS.get(kind, "#333333"), lw=1.5, ls="-.", label=f"TTC to VRU {vid} ({kind})")
+    ax2.set_ylim(0.0, TTC_TOP_S)
+    ax2.set_ylabel(f"time to collision [s] (axis cut at {TTC_TOP_S:g} s)")
+    _mark_vve_times(ax, vv)
+    _mark_vve_times(ax_q, vv, labels=False)
+    first, ttc = fx["first_intervention_t_s"], fx["ttc_at_first_intervention_s"]
+    if first is not None:
+        text = f"first intervention t = {first:.2f} s"
+        if ttc is not None:
+            ax2.plot(first, ttc, "o", color=MOMENT_STYLE["first_intervention"], ms=7, zorder=9)
+            text += f"\nTTC to VRU {fx['ttc_vru_id']}: {ttc:.2f} s"
+        if fx["time_before_contact_s"] is not None:
+            text += f"\ncontact at t = {fx['contact_t_s']:.2f} s, {fx['time_before_contact_s']:.2f} s later"
+        a_cmd = fx["accel_cmd_at_first_intervention_mps2"]
+        if a_cmd is not None:
+            text += f"\ncommand {a_cmd:.2f} m/s^2 (nominal {fx['accel_nominal_at_first_intervention_mps2'] or math.nan:.2f})"
+        anchor = (first, ttc if ttc is not None and ttc < TTC_TOP_S else 0.5 * TTC_TOP_S)
+        left = first > 0.6 * max(vv.t_end_s, 1.0)
+        ax2.annotate(text, anchor, xytext=(-12 if left else 12, 24), textcoords="offset points", fontsize=8,
+                     ha="right" if left else "left", color=MOMENT_STYLE["first_intervention"], zorder=10,
+                     bbox=dict(fc="white", ec=MOMENT_STYLE["first_intervention"], alpha=0.92),
+                     arrowprops=dict(arrowstyle="-", color=MOMENT_STYLE["first_intervention"], lw=0.8))
+    else:
+        ax.text(0.01, 0.04, "the safety filter never intervened", transform=ax.transAxes, fontsize=8)
+    # fix qualities: when the car's receiver sent each fix and when the world placed it
+    rows = [(1.0, "sent", vv.real), (0.0, "placed", vv.virtual)]
+    for y, _name, tr in rows:
+        if tr is not None and len(tr):
+            ax_q.scatter(tr.t_rec_s, np.full(len(tr), y), c=[_quality_color(q) for q in tr.quality], s=30,
+                         marker="s", edgecolors="none", zorder=3)
+    for t_ev, e in vv.events:
+        name = e.get("event", "")
+        color = "#c92a2a" if name in ("rtk_fix_lost", "safe_state_entered") else "#2b8a3e"
+        for axis in (ax, ax_q):
+            axis.axvline(t_ev, color=color, lw=1.0, ls=":", zorder=2)
+        ax_q.annotate(name.replace("_", " "), (t_ev, 0.5), xytext=(2, 0), textcoords="offset points", fontsize=6.5,
+                      color=color, rotation=90, va="center", ha="left")
+    ax_q.set_yticks([0.0, 1.0], ["placed (world)", "sent (car)"])
+    ax_q.set_ylim(-0.6, 1.6)
+    ax_q.set_ylabel("GNSS fix", fontsize=8)
+    ax_q.grid(True, axis="x", alpha=0.3)
+    ax_q.set_xlabel("time [s]")
+    ax_q.set_xlim(0.0, max(vv.t_end_s, 1.0))
+    qualities = sorted({*(vv.real.quality if vv.real else ()), *(vv.virtual.quality if vv.virtual else ())},
+                       key=lambda q: (q not in QUALITY_COLORS, q))
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    hq = [Line2D([], [], marker="s", ls="none", color=_quality_color(q), label=f"fix {q}") for q in qualities]
+    if vv.events:
+        hq.append(Line2D([], [], color="#c92a2a", ls=":", label="RTK fix lost / safe state entered"))
+    fig.legend(h1 + h2 + hq, l1 + l2 + [h.get_label() for h in hq], loc="outside lower center", ncols=3,
+               fontsize=7, frameon=False)
+    ax.set_title(_title(view, "VVE: the ECU's reaction against the time to collision"), fontsize=10)
+    fig.savefig(out)
+    return out
+
+
+VVE_CAPTIONS = {
+    "vve_paths.png": "Fig. 5.16 of the seed thesis: left the path the car drove in the real world (its GNSS fixes, "
+                     "local ENU east/north about the datum, markers coloured by fix quality), right the same path "
+                     "in the virtual world after the run's rigid transform (rotation θ, offset t), with the map, "
+                     "the actors' trajectories and the footprints at the ECU's first intervention and at contact.",
+    "vve_yaw.png": "Fig. 5.17: yaw angle history. Real ENU yaw = 90° - heading (the fixes' true heading, else the "
+                   "course over ground, as the receivers choose), and the virtual ego's yaw, both unwrapped. Below, "
+                   "their difference at every fix: the transform's constant rotation θ.",
+    "vve_reaction.png": "The ECU's acceleration command (after the safety filter) and the nominal one, the safety "
+                        "filter's interventions shaded, and the time to collision to each VRU (right axis). Below, "
+                        "the quality of every fix as the car sent it and as the world placed it, with the RTK-fix "
+                        "and safe-state events.",
+}
+
+
+def _vve_html(view: RunView, fx: dict, pngs: list[Path]) -> list[str]:
+    e = html.escape
+    t = fx["transform"]
+    q = lambda d: ", ".join(f"{k} {n}" for k, n in d.items()) or "-"
+    moved = "; ".join(f"actor {a['actor_id']}: conflict point ({a['conflict_point_m'][0]:.2f}, "
+                      f"{a['conflict_point_m'][1]:.2f}) m, {a['distance_travelled_m']:.1f} m along the path, "
+                      f"turned {math.degrees(a['rotation_rad']):.2f}°" for a in fx.get("actors_moved") or ()) or "none"
+    start = fx.get("segment_start_s")
+    tod = fx.get("utc_tod_at_start_s")
+    tod_txt = "" if tod is None else time.strftime(" (UTC %H:%M:%S)", time.gmtime(tod))
+    rows = [("trace", fx.get("trace") or "-"),
+            ("segment start", (f"{start:.1f} s into the trace" if isinstance(start, (int, float)) else "-") + tod_txt),
+            ("fixes", f"{fx['fixes_sent']} sent by the car, {fx['fixes_placed']} placed in the virtual world"),
+            ("qualities", f"sent: {q(fx['quality_sent'])}; placed: {q(fx['quality_placed'])}"),
+            ("heading from", q(fx["heading_sources"])),
+            ("transform", f"datum {t['datum_lat_deg']:.7f}°, {t['datum_lon_deg']:.7f}°, {t['datum_h_m']:.2f} m; "
+                          f"rotation {t['rotation_deg']:.3f}° ({t['rotation_rad']:.5f} rad); "
+                          f"offset ({t['offset_x_m']:.3f}, {t['offset_y_m']:.3f}) m; lever arm {t['lever_arm_m']} m"),
+            ("actors moved", moved)]
+    if "real_path_length_m" in fx:
+        rows.append(("path length at the fixes", f"real {fx['real_path_length_m']:.3f} m, virtual "
+                     f"{fx['virtual_path_length_m']:.3f} m ({fx['path_length_difference_pct']:.4f} %)"))
+        rows.append(("yaw difference virtual - real", f"{fx['yaw_difference_mean_deg']:.3f}° (largest deviation "
+                     f"{fx['yaw_difference_max_deviation_deg']:.4f}°)"))
+    rows += [("first intervention", _fmt(fx["first_intervention_t_s"], "s")),
+             ("TTC at the first intervention", "-" if fx["ttc_at_first_intervention_s"] is None else
+              f"{fx['ttc_at_first_intervention_s']:.2f} s (VRU {fx['ttc_vru_id']})"),
+             ("contact", "none" if fx["contact_t_s"] is None else
+              f"{fx['contact_t_s']:.2f} s" + ("" if fx["contact_with"] is None else f" with actor {fx['contact_with']}")),
+             ("time from the first intervention to contact", _fmt(fx["time_before_contact_s"], "s")),
+             ("RTK-fix and safe-state events", "; ".join(f"{ev['t_s']:.2f} s {ev['event']}" for ev in fx["events"])
+              or "none"),
+             ("finding", fx.get("finding") or "-")]
+    parts = ["<h2>VVE: the recorded car in the virtual world</h2>", _table(rows)]
+    for p in pngs:
+        data = base64.b64encode(p.read_bytes()).decode()
+        parts.append(f"<figure><a href='{e(p.name)}'><img src='data:image/png;base64,{data}' alt='{e(p.stem)}'></a>"
+                     f"<figcaption><a href='{e(p.name)}'>{e(p.name)}</a>: {e(VVE_CAPTIONS.get(p.name, ''))}"
+                     "</figcaption></figure>")
+    return parts
+
+
 # --- Foxglove layout -------------------------------------------------------------------------------
 
 def _plot_path(topic: str, path: str, label: str) -> dict:
@@ -1059,7 +1707,9 @@ CAPTIONS = {
 }
 
 
-def render_html(view: RunView, pngs: list[Path], layout_file: Path | None, layout_problems: list[str]) -> str:
+def render_html(view: RunView, pngs: list[Path], layout_file: Path | None, layout_problems: list[str],
+                vve: tuple[dict, list[Path]] | None = None) -> str:
+    """The page; ``vve`` (a VVE run's figures and PNGs) adds the VVE section."""
     s = view.summary or {}
     verdict, reason = _verdict(view)
     kf = key_figures(view)
@@ -1129,6 +1779,9 @@ def render_html(view: RunView, pngs: list[Path], layout_file: Path | None, layou
                      + "<p>E2E checks: " + e("every frame and datagram OK" if s.get("e2e") and not bad else
                                              "; ".join(f"{k} {v}" for k, v in bad.items()) or "-") + "</p>")
 
+    if vve is not None:
+        parts += _vve_html(view, *vve)
+
     parts.append("<h2>Plots</h2>")
     for p in pngs:
         data = base64.b64encode(p.read_bytes()).decode()
@@ -1191,6 +1844,13 @@ def report(run_dir: Path, out: Path | None = None, progress: Callable[[str], Non
                                    out / "acceleration.png")),
                 wrote(plot_distance(view, out / "distance.png")),
                 wrote(plot_time_to_zone(view, out / "time_to_zone.png"))]
+        vv = load_vve(view)
+        vve_fx, vve_pngs = None, []
+        if vv is not None:
+            vve_fx = vve_figures(view, vv)
+            vve_pngs = [wrote(plot_vve_paths(view, vv, out / "vve_paths.png")),
+                        wrote(plot_vve_yaw(view, vv, out / "vve_yaw.png")),
+                        wrote(plot_vve_reaction(view, vv, out / "vve_reaction.png"))]
         layout = foxglove_layout([c.actor_id for c in view.plotted_vrus()])
         problems = check_layout(layout, rec)
         layout_file = out / "foxglove_layout.json"
@@ -1199,7 +1859,8 @@ def report(run_dir: Path, out: Path | None = None, progress: Callable[[str], Non
         for prob in problems:
             say(f"note: foxglove layout: {prob}")
         page = out / "report.html"
-        page.write_text(render_html(view, pngs, layout_file, problems), encoding="utf-8")
+        page.write_text(render_html(view, pngs, layout_file, problems,
+                                    None if vv is None else (vve_fx, vve_pngs)), encoding="utf-8")
         wrote(page)
         result = {
             "run_dir": str(run_dir), "report_dir": str(out),
@@ -1216,8 +1877,10 @@ def report(run_dir: Path, out: Path | None = None, progress: Callable[[str], Non
             "interventions_s": view.interventions,
             "layout_problems": problems,
             "warnings": view.warnings,
-            "files": [p.name for p in pngs] + [layout_file.name, page.name, "report.json"],
+            "files": [p.name for p in pngs + vve_pngs] + [layout_file.name, page.name, "report.json"],
         }
+        if vve_fx is not None:
+            result["vve"] = vve_fx
         (out / "report.json").write_text(json.dumps(result, indent=2) + "\n")
         wrote(out / "report.json")
     except OSError as exc:
