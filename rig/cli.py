@@ -60,7 +60,7 @@ def vve_from_args(args: argparse.Namespace):
         datum=_floats(args.vve_datum, 3, "--vve-datum") if args.vve_datum else None,
         rotation_rad=None if args.vve_rotation_deg is None else math.radians(args.vve_rotation_deg),
         offset_m=_floats(args.vve_offset, 2, "--vve-offset") if args.vve_offset else None,
-        lever_arm_m=_floats(args.lever_arm, 3, "--lever-arm") if args.lever_arm else (0.0, 0.0, 0.0),
+        lever_arm_m=_floats(args.lever_arm, 3, "--lever-arm") if args.lever_arm else None,
         min_quality=args.gnss_min_quality, fix_lost_timeout_s=args.fix_lost_timeout,
         vru_traces=tuple(_vru_trace(t) for t in args.vru_trace))
 
@@ -184,11 +184,11 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--vru-trace", action="append", default=[], metavar="FILE[@X,Y]",
                    help="a recorded pedestrian (GNSS trace) replayed into the world, through the run's "
                         "frame transform, or with its first fix placed at X,Y (repeatable)")
-    v.add_argument("--gnss-min-quality", default="rtk_fixed",
+    v.add_argument("--gnss-min-quality", default=None,
                    choices=["rtk_fixed", "rtk_float", "dgps", "single"],
-                   help="below this the RTK fix counts as lost (default rtk_fixed)")
-    v.add_argument("--fix-lost-timeout", type=float, default=1.0, metavar="S",
-                   help="a lost fix puts the ECU in its safe state after S seconds (default 1)")
+                   help="below this the RTK fix counts as lost (default: the scenario's [vve], else rtk_fixed)")
+    v.add_argument("--fix-lost-timeout", type=float, default=None, metavar="S",
+                   help="a lost fix puts the ECU in its safe state after S seconds (default: [vve], else 1)")
     u.set_defaults(func=_cmd_up)
     w = sub.add_parser("sweep", help="a grid of rig up runs in parallel, with CSV, JSON, plots and a table")
     w.add_argument("--scenario", required=True)

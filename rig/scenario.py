@@ -133,6 +133,19 @@ class EcuSpec:
 
 
 @dataclass(frozen=True)
+class VveSpec:
+    """``[vve]``: how a VVE run of this scenario places the real car (every key optional; the
+    command line's ``--vve-datum``, ``--vve-rotation-deg``, ``--vve-offset``, ``--lever-arm``,
+    ``--gnss-min-quality`` and ``--fix-lost-timeout`` override them)."""
+    datum: tuple[float, float, float] | None = None     # lat [deg], lon [deg], ellipsoidal h [m]
+    rotation_deg: float | None = None                  # with offset_m: an explicit map transform
+    offset_m: tuple[float, float] | None = None
+    lever_arm_m: tuple[float, float, float] | None = None
+    min_quality: str | None = None                     # rtk_fixed, rtk_float, dgps, single
+    fix_lost_timeout_s: float | None = None
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     title: str
@@ -146,6 +159,7 @@ class Scenario:
     end: EndSpec
     pass_criteria: PassCriteria
     ecu: EcuSpec
+    vve: VveSpec = field(default_factory=VveSpec)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -229,7 +243,7 @@ class _Loader:
 
     # --- the file's tables -------------------------------------------------------------------
     def load(self, doc: dict) -> Scenario:
-        self.check_keys(doc, "", {"scenario", "map", "ego", "actors", "sensor", "end", "pass", "ecu"})
+        self.check_keys(doc, "", {"scenario", "map", "ego", "actors", "sensor", "end", "pass", "ecu", "vve"})
         head = self.get(doc, "", "scenario", dict)
         self.check_keys(head, "scenario", {"name", "title", "description", "seed"})
         m = self.get(doc, "", "map", dict)
@@ -280,7 +294,36 @@ class _Loader:
             end=self.end(self.get(doc, "", "end", dict)),
             pass_criteria=self.pass_criteria(self.get(doc, "", "pass", dict, {})),
             ecu=self.ecu(self.get(doc, "", "ecu", dict, {})),
+            vve=self.vve(self.get(doc, "", "vve", dict, {})),
         )
+
+    def vve(self, v: dict) -> VveSpec:
+        self.check_keys(v, "vve", {"datum", "rotation_deg", "offset_m", "lever_arm_m", "min_quality",
+                                   "fix_lost_timeout_s"})
+
+        def numbers(key: str, n: int):
+            if key not in v:
+                return None
+            vals = v[key]
+            if not isinstance(vals, list) or len(vals) != n or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals):
+                self.fail(f"vve.{key}", f"expected a list of {n} finite numbers, got {vals!r}")
+            return tuple(float(x) for x in vals)
+        datum = numbers("datum", 3)
+        if datum is not None and not (-90.0 <= datum[0] <= 90.0 and -180.0 <= datum[1] <= 180.0):
+            self.fail("vve.datum", f"latitude must be in [-90, 90] and longitude in [-180, 180], got {list(datum)}")
+        rotation = self.get(v, "vve", "rotation_deg", float, None)
+        offset = numbers("offset_m", 2)
+        if (rotation is None) != (offset is None):
+            self.fail("vve.rotation_deg" if rotation is None else "vve.offset_m",
+                      "an explicit transform needs both rotation_deg and offset_m")
+        quality = self.get(v, "vve", "min_quality", str, None)
+        if quality is not None and quality not in ("rtk_fixed", "rtk_float", "dgps", "single"):
+            self.fail("vve.min_quality", f"expected one of rtk_fixed, rtk_float, dgps, single, got {quality!r}")
+        timeout = self.get(v, "vve", "fix_lost_timeout_s", float, None)
+        if timeout is not None:
+            self.positive(timeout, "vve.fix_lost_timeout_s")
+        return VveSpec(datum, rotation, offset, numbers("lever_arm_m", 3), quality, timeout)
 
     def ego(self, e: dict) -> EgoSpec:
         self.check_keys(e, "ego", {"start", "start_speed_mps", "route", "speed_mps", "length_m", "width_m"})
@@ -396,7 +439,8 @@ class _Loader:
                                    None if a.get("path_times_s") is None else tuple(a["path_times_s"]))
                          for a in d["actors"]),
             sensor=SensorSpec(**d["sensor"]), end=EndSpec(**d["end"]),
-            pass_criteria=PassCriteria(**d["pass_criteria"]), ecu=EcuSpec(**d["ecu"]))
+            pass_criteria=PassCriteria(**d["pass_criteria"]), ecu=EcuSpec(**d["ecu"]),
+            vve=VveSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("vve", {}).items()}))
 
 
 def scenario_path(name_or_path: str) -> Path:

@@ -57,9 +57,10 @@ class VveOptions:
     datum: tuple[float, float, float] | None = None   # lat, lon, h; None: the segment's first fix
     rotation_rad: float | None = None        # with offset: an explicit map transform
     offset_m: tuple[float, float] | None = None
-    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    min_quality: str = "rtk_fixed"           # below this the RTK fix counts as lost
-    fix_lost_timeout_s: float = 1.0          # lost for this long: the ECU goes to its safe state
+    # None: the scenario's [vve] value, else the default in brackets
+    lever_arm_m: tuple[float, float, float] | None = None   # (0, 0, 0)
+    min_quality: str | None = None           # below this the RTK fix counts as lost (rtk_fixed)
+    fix_lost_timeout_s: float | None = None  # lost for this long: the ECU goes to its safe state (1 s)
     # recorded pedestrians: (file, where its first fix lands in the virtual world, or None = the
     # run's own transform, which needs the recording to lie near the datum)
     vru_traces: tuple[tuple[Path, tuple[float, float] | None], ...] = ()
@@ -71,12 +72,13 @@ class VveOptions:
     def __post_init__(self) -> None:
         if self.closed_loop == (self.trace is not None):
             raise VveError("VVE needs either --trace FILE (replay) or --closed-loop, not both and not neither")
-        if self.min_quality not in QUALITY_NAMES or self.min_quality == "none":
+        if self.min_quality is not None and (self.min_quality not in QUALITY_NAMES or self.min_quality == "none"):
             raise VveError(f"--gnss-min-quality must be one of {sorted(set(QUALITY_NAMES) - {'none'})}, "
                            f"got {self.min_quality!r}")
         if (self.rotation_rad is None) != (self.offset_m is None):
             raise VveError("an explicit VVE transform needs both rotation and offset")
-        if not (math.isfinite(self.fix_lost_timeout_s) and self.fix_lost_timeout_s > 0):
+        if self.fix_lost_timeout_s is not None and not (math.isfinite(self.fix_lost_timeout_s)
+                                                         and self.fix_lost_timeout_s > 0):
             raise VveError(f"the fix-lost timeout must be > 0 s, got {self.fix_lost_timeout_s}")
 
 
@@ -295,8 +297,21 @@ def add_vru_traces(sc: Scenario, opts: VveOptions, transform: FrameTransform, sa
     return replace(sc, actors=tuple(actors)), added
 
 
+def with_scenario_defaults(opts: VveOptions, sc: Scenario) -> VveOptions:
+    """Fill what the command line left open from the scenario's ``[vve]`` table, then the defaults."""
+    spec = sc.vve
+    rotation, offset = opts.rotation_rad, opts.offset_m
+    if rotation is None and spec.rotation_deg is not None:
+        rotation, offset = math.radians(spec.rotation_deg), spec.offset_m
+    return replace(opts, datum=opts.datum or spec.datum, rotation_rad=rotation, offset_m=offset,
+                   lever_arm_m=opts.lever_arm_m or spec.lever_arm_m or (0.0, 0.0, 0.0),
+                   min_quality=opts.min_quality or spec.min_quality or "rtk_fixed",
+                   fix_lost_timeout_s=opts.fix_lost_timeout_s or spec.fix_lost_timeout_s or 1.0)
+
+
 def prepare_vve(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, dict]:
     """The scenario as the VVE run plays it, and ``options["vve"]`` for the run's config."""
+    opts = with_scenario_defaults(opts, sc)
     sc, vve = _prepare_ego(sc, opts, say)
     if opts.vru_traces:
         sc, vve["vru_traces"] = add_vru_traces(sc, opts, transform_from_options(vve), say)
