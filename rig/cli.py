@@ -134,6 +134,17 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return status
 
 
+def _cmd_catalogue(args: argparse.Namespace) -> int:
+    from rig.catalogue import CatalogueOptions, catalogue
+    out = args.out or Path("runs") / f"catalogue-{datetime.now():%Y%m%d-%H%M%S}"
+    names = [n for n in (args.scenarios or "").split(",") if n]
+    try:
+        return catalogue(CatalogueOptions(out=out, scenarios=names or None, jobs=args.jobs, progress=not args.quiet))
+    except ScenarioError as exc:
+        print(f"rig: scenario error: {exc}", file=sys.stderr)
+        return 2
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from rig.report import ReportError, report
     try:
@@ -206,6 +217,12 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=_cmd_sweep)
     s = sub.add_parser("scenarios", help="list the scenario files")
     s.set_defaults(func=_cmd_scenarios)
+    c = sub.add_parser("catalogue", help="every catalogue scenario with the safety layer off and on: the table")
+    c.add_argument("--scenarios", default=None, metavar="S1,S2,...", help="only these (default: catalogue = true)")
+    c.add_argument("--out", type=Path, default=None, help="folder (default: a new one under runs/)")
+    c.add_argument("--jobs", type=int, default=0, help="runs in parallel (default: the number of cores)")
+    c.add_argument("--quiet", action="store_true")
+    c.set_defaults(func=_cmd_catalogue)
     r = sub.add_parser("report", help="plots, an HTML page and a Foxglove layout of a run, from its run.mcap")
     r.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run's folder (the one that holds run.mcap)")
     r.add_argument("--out", type=Path, default=None, help="folder for the report (default: RUN_DIR/report)")

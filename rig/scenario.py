@@ -160,6 +160,7 @@ class Scenario:
     pass_criteria: PassCriteria
     ecu: EcuSpec
     vve: VveSpec = field(default_factory=VveSpec)
+    catalogue: bool = False  # one of the scenarios `rig catalogue` runs with the safety layer off and on
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -245,7 +246,7 @@ class _Loader:
     def load(self, doc: dict) -> Scenario:
         self.check_keys(doc, "", {"scenario", "map", "ego", "actors", "sensor", "end", "pass", "ecu", "vve"})
         head = self.get(doc, "", "scenario", dict)
-        self.check_keys(head, "scenario", {"name", "title", "description", "seed"})
+        self.check_keys(head, "scenario", {"name", "title", "description", "seed", "catalogue"})
         m = self.get(doc, "", "map", dict)
         self.check_keys(m, "map", {"lanes", "intersections", "stop_signs", "crosswalks"})
         lanes = []
@@ -295,6 +296,7 @@ class _Loader:
             pass_criteria=self.pass_criteria(self.get(doc, "", "pass", dict, {})),
             ecu=self.ecu(self.get(doc, "", "ecu", dict, {})),
             vve=self.vve(self.get(doc, "", "vve", dict, {})),
+            catalogue=self.get(head, "scenario", "catalogue", bool, False),
         )
 
     def vve(self, v: dict) -> VveSpec:
@@ -440,7 +442,8 @@ class _Loader:
                          for a in d["actors"]),
             sensor=SensorSpec(**d["sensor"]), end=EndSpec(**d["end"]),
             pass_criteria=PassCriteria(**d["pass_criteria"]), ecu=EcuSpec(**d["ecu"]),
-            vve=VveSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("vve", {}).items()}))
+            vve=VveSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("vve", {}).items()}),
+            catalogue=d.get("catalogue", False))
 
 
 def scenario_path(name_or_path: str) -> Path:

@@ -155,6 +155,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "total_wall_time_s": round(wall_total_s, 3),
         "realtime_factor": round(sim_s / sup.wall_s, 3) if sup.wall_s > 0 else None,
         "deadline_misses": {n: c.get("deadline_misses", 0) for n, c in clocks.items()},
+        "slow_process_waits": getattr(sup, "busy_extensions", 0),
         "clocks": clocks,
         "can_bus": sup.can_description,
         "can_bus_load": can_bus_load(links.get("can", {}), sim_s),
@@ -210,6 +211,9 @@ def format_summary(s: dict) -> str:
     rtf = s["realtime_factor"]
     lines.append(f" simulated {s['sim_time_s']:.2f} s in {s['run_wall_time_s']:.2f} s"
                  f" (real-time factor {'-' if rtf is None else rtf})")
+    if s.get("slow_process_waits"):
+        lines.append(f" the machine was overloaded: {s['slow_process_waits']} times a process answered late "
+                     f"but was busy, and was given more time")
     misses = s.get("deadline_misses") or {}
     if misses:
         lines.append(" deadline misses: " + ", ".join(f"{n} {c}" for n, c in sorted(misses.items())))

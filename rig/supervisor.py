@@ -35,6 +35,9 @@ EXIT_PASS, EXIT_FAIL, EXIT_ERROR = 0, 1, 2
 HEALTH_TIMEOUT_S = 90.0
 ACK_TIMEOUT_S = 15.0        # the first ticks (lazy imports, solver set-up) may be slow
 HANG_TIMEOUT_S = 0.4        # after that, a process that does not answer for this long hangs
+# ... unless its main thread is running and using CPU (busy on a loaded machine, not stopped or
+# stuck waiting): such a process gets more time, up to this long without an answer
+BUSY_LIMIT_S = 5.0
 REPORT_TIMEOUT_S = 10.0
 STOP_GRACE_S = 3.0
 DT_S = 0.01
@@ -126,6 +129,8 @@ class Supervisor:
         self.can_description: str | None = None
         self._heard: dict[str, float] = {}   # real time: when each process was last heard of
         self._failed: set[str] = set()
+        self._cpu_seen: dict[str, int] = {}
+        self.busy_extensions = 0  # times a silent process was found busy and given more time
         self.error_detected_ns: int | None = None  # CLOCK_MONOTONIC when the rig error was noticed       # processes that died or hung; nothing more is awaited from them
 
     # --- set-up ------------------------------------------------------------------------------------
@@ -213,6 +218,33 @@ class Supervisor:
         cfg.write(self.run_dir / "config.json")
         return cfg
 
+    def _main_thread(self, name: str) -> tuple[str, int] | None:
+        """(state, user + system CPU ticks) of a process's main thread, from /proc."""
+        try:
+            pid = self.procs[name].pid
+            f = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return f[0], int(f[11]) + int(f[12])
+        except (OSError, IndexError, KeyError, ValueError):
+            return None
+
+    def _busy(self, names, silent_since: float) -> set[str]:
+        """Those of ``names`` whose main thread is running or waiting for a CPU (state R or D), or
+        has used CPU since the last look and is not stopped, while they have been silent for less
+        than ``BUSY_LIMIT_S``: slow (a loaded machine), not stopped or stuck waiting."""
+        busy = set()
+        if time.monotonic() - silent_since >= BUSY_LIMIT_S:
+            return busy
+        for n in names:
+            now = self._main_thread(n)
+            last = self._cpu_seen.get(n)
+            if now is not None and (now[0] in "RD" or (now[0] not in "Tt" and last is not None and now[1] > last)):
+                busy.add(n)
+            if now is not None:
+                self._cpu_seen[n] = now[1]
+        if busy:
+            self.busy_extensions += 1
+        return busy
+
     def _hang_reason(self, names) -> str:
         """What the OS says about processes that stopped answering (stopped by a signal, or busy)."""
         states = []
@@ -294,13 +326,20 @@ class Supervisor:
             self.cp.put_json({"k": k, "t_ns": int(round(k * DT_S * 1e9)), "expect": self._expect()}, "tick")
             pending = set(self.lockstep_names)
             timeout = ACK_TIMEOUT_S if k < 10 else HANG_TIMEOUT_S
-            deadline = time.monotonic() + timeout
+            t_tick = time.monotonic()
+            deadline = t_tick + timeout
+            for n in pending:
+                seen = self._main_thread(n)
+                if seen is not None:
+                    self._cpu_seen[n] = seen[1]
             while pending:
                 try:
                     key, payload = acks_q.get(timeout=0.05)
                 except queue.Empty:
                     self._drain_health()
                     self._check_alive()
+                    if time.monotonic() > deadline and pending <= self._busy(pending, t_tick):
+                        deadline = time.monotonic() + HANG_TIMEOUT_S  # all still working: wait on
                     if time.monotonic() > deadline:
                         self._failed |= pending
                         raise RigTimeoutError(f"process {', '.join(sorted(pending))} did not acknowledge lockstep "
@@ -341,6 +380,9 @@ class Supervisor:
             self._drain_health()
             self._check_alive()
             silent = [n for n, t in self._heard.items() if time.monotonic() - t > HANG_TIMEOUT_S]
+            if silent:
+                busy = self._busy(silent, min(self._heard[n] for n in silent))
+                silent = [n for n in silent if n not in busy]
             if silent:
                 self._failed |= set(silent)
                 raise RigTimeoutError(f"process {', '.join(silent)} sent no heartbeat for {HANG_TIMEOUT_S:g} s: "
