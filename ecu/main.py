@@ -57,7 +57,8 @@ class EcuProcess(RigProcess):
         self.lateral = make_controller("lateral", sc.ecu.lateral, p.get("lateral"))
         self.longitudinal = make_controller("longitudinal", sc.ecu.longitudinal, p.get("longitudinal"))
         safety_name = sc.ecu.safety if cfg.safety else "none"
-        self.safety = make_controller("safety", safety_name, p.get("safety"))
+        # --no-safety: the pass-through filter, which takes none of the scenario's safety parameters
+        self.safety = make_controller("safety", safety_name, p.get("safety") if cfg.safety else None)
         log.info("controllers: decision=%s lateral=%s longitudinal=%s safety=%s", sc.ecu.decision, sc.ecu.lateral,
                  sc.ecu.longitudinal, safety_name)
         self.current = Decision(self.route.speed_mps)

@@ -271,7 +271,11 @@ def process_main(cls: type[RigProcess], argv: list[str] | None = None) -> int:
     cfg = RunConfig.read(args.config)
     try:
         proc = cls(cfg)
-    except (RigError, ValueError, OSError) as exc:
-        log.error("%s failed to start: %s", cls.name, exc)
-        return 2
+    except Exception as exc:  # noqa: BLE001 - any failure to start is reported the same way
+        detail = str(exc) if isinstance(exc, (RigError, ValueError, OSError)) else traceback.format_exc()
+        log.error("%s failed to start: %s", cls.name, detail)
+        logging.shutdown()
+        # A half-built process may hold a Zenoh session whose threads would keep it alive; exit
+        # now so that the supervisor sees the exit at once instead of waiting for its health.
+        os._exit(2)
     return proc.run()

@@ -205,7 +205,7 @@ def format_summary(s: dict) -> str:
     if len(vrus) > MAX_VRU_LINES:
         lines.append(f"   ... and {len(vrus) - MAX_VRU_LINES} more VRUs, further away (all in summary.json)")
     lat = s.get("lateral") or {}
-    if lat.get("max_abs_error_m") is not None:
+    if lat.get("max_abs_error_m") is not None and lat.get("rms_error_m") is not None:
         lines.append(f" lateral error from the route: max {lat['max_abs_error_m']:.3f} m, RMS {lat['rms_error_m']:.3f} m"
                      + ("  DIVERGED" if lat.get("diverged") else ""))
     rtf = s["realtime_factor"]
