@@ -155,6 +155,70 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from ecu.learning.agents import parse_overrides
+    from ecu.learning.train import TrainOptions, train
+    try:
+        opts = TrainOptions(task=args.task, seed=args.seed, steps=args.steps, out=args.out, preset=args.preset,
+                            overrides=parse_overrides(args.set), checkpoint_every=args.checkpoint_every,
+                            eval_episodes=args.eval_episodes, progress=not args.quiet)
+        result = train(opts)
+    except (RigError, ValueError) as exc:
+        print(f"rig train: {exc}", file=sys.stderr)
+        return 2
+    tr = result.card["training"]
+    print(f"rig train: {result.out}: {tr['steps']} steps, {tr['episodes']} episodes, CPU {tr['cpu_time_s']} s, "
+          f"{tr['steps_per_s']} steps/s; weights {result.out / result.card['weights']}")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from ecu.learning.evaluate import EvalOptions, evaluate, format_table
+    try:
+        res = evaluate(EvalOptions(task=args.task, weights=args.weights, episodes=args.episodes, seed0=args.seed0,
+                                   cbf=not args.no_cbf, out=args.out, update_card=args.update_card,
+                                   progress=not args.quiet))
+    except (RigError, ValueError) as exc:
+        print(f"rig eval: {exc}", file=sys.stderr)
+        return 2
+    print(f"{res['task']} ({res['env_id']}), {res['weights']}, seeds {res['seeds'][0]}..{res['seeds'][1]}")
+    print(format_table([res["summary"]]))
+    if res["inference"]:
+        inf = res["inference"]
+        print(f"per decision: numpy median {inf['numpy']['median_us']} us, p99 {inf['numpy']['p99_us']} us; "
+              f"torch median {inf['torch']['median_us']} us, p99 {inf['torch']['p99_us']} us")
+    print(f"results: {res['path']}")
+    return 0
+
+
+def _add_learning_parsers(sub) -> None:
+    # Not imported from ecu.learning.train (TASKS): that would load the environments for every rig command.
+    aliases = "grid, lane2, lane3, crosswalk, cartpole"
+    t = sub.add_parser("train", help="train a DQN/DDQN decision maker on a gymnasium task")
+    t.add_argument("task", metavar="TASK", help=f"a gymnasium id or an alias ({aliases})")
+    t.add_argument("--seed", type=int, required=True, help="seeds the nets, exploration, replay and the env")
+    t.add_argument("--steps", type=int, default=300_000, help="environment steps (default 300000)")
+    t.add_argument("--out", type=Path, default=None, help="run folder (default: a new one under runs/)")
+    t.add_argument("--preset", choices=["dqn", "ddqn"], default="ddqn", help="the seed's settings (default ddqn)")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one agent setting, e.g. eps_decay_steps=50000 or hidden=64,64 (repeatable)")
+    t.add_argument("--checkpoint-every", type=int, default=50_000, metavar="STEPS", help="default 50000")
+    t.add_argument("--eval-episodes", type=int, default=0, metavar="N",
+                   help="evaluate the final policy on N held-out seeds for the model card (default: no)")
+    t.add_argument("--quiet", action="store_true", help="no progress line")
+    t.set_defaults(func=_cmd_train)
+    e = sub.add_parser("eval", help="success rate and collisions of a trained policy over held-out seeds")
+    e.add_argument("task", metavar="TASK", help=f"a gymnasium id or an alias ({aliases})")
+    e.add_argument("--weights", type=Path, required=True, metavar="FILE.npz", help="policy from rig train")
+    e.add_argument("--episodes", type=int, default=200, help="default 200")
+    e.add_argument("--seed0", type=int, default=10_000, help="episode i uses seed SEED0 + i (default 10000)")
+    e.add_argument("--no-cbf", action="store_true", help="make the env with cbf=False (no CBF-QP layer)")
+    e.add_argument("--out", type=Path, default=None, help="results JSON (default: eval_[no_]cbf.json by the weights)")
+    e.add_argument("--update-card", action="store_true", help="add the result to the model card by the weights")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=_cmd_eval)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rig", description="Vehicle HIL / VVE co-simulation rig")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -227,6 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run's folder (the one that holds run.mcap)")
     r.add_argument("--out", type=Path, default=None, help="folder for the report (default: RUN_DIR/report)")
     r.set_defaults(func=_cmd_report)
+    _add_learning_parsers(sub)
     return ap
 
 

@@ -1,0 +1,138 @@
+"""``rig eval TASK``: a trained policy's success rate and collisions over held-out seeds.
+
+Episode ``i`` starts from ``env.reset(seed=seed0 + i)`` (default ``seed0`` = 10 000, far from the
+training seeds) and runs the greedy policy (:class:`~ecu.learning.agents.NumpyPolicy`) until the
+episode terminates or is truncated. ``success`` and ``collision`` are read from the final ``info``.
+With ``cbf=False`` the environment is made as ``gymnasium.make(id, cbf=False)`` (the keyword is
+:data:`CBF_KEYWORD`, or ``EvalOptions.layer_keyword``): the policy acts
+without the CBF-QP layer beneath it; otherwise the environment's default (the layer on) is used.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+# The environments' keyword that switches the CBF-QP layer beneath the policy off (``make(id, cbf=False)``).
+CBF_KEYWORD = "safety"  # the environments' name for the CBF layer (as rig up --no-safety)
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    task: str
+    weights: Path
+    episodes: int = 200
+    seed0: int = 10_000
+    cbf: bool = True
+    out: Path | None = None          # results JSON (default: eval_cbf.json / eval_no_cbf.json by the weights)
+    max_steps: int = 100_000         # per episode, in case the environment has no time limit
+    timing: bool = True              # measure numpy and torch time per decision on the episodes' observations
+    update_card: bool = False        # add the summary to the model card beside the weights
+    progress: bool = True
+    layer_keyword: str = CBF_KEYWORD
+
+    def __post_init__(self) -> None:
+        if self.episodes <= 0:
+            raise ValueError(f"--episodes must be > 0, got {self.episodes}")
+        if self.seed0 < 0:
+            raise ValueError(f"--seed0 must be >= 0, got {self.seed0}")
+        if self.max_steps <= 0:
+            raise ValueError(f"max_steps must be > 0, got {self.max_steps}")
+
+
+def evaluate(opts: EvalOptions) -> dict[str, Any]:
+    """Run the episodes; write and return the results (``summary``, per-episode rows, inference time)."""
+    from ecu.learning.agents import NumpyPolicy, inference_times
+    from ecu.learning.train import check_spaces, make_env, resolve_task, write_model_card
+
+    weights = Path(opts.weights)
+    policy = NumpyPolicy.load(weights)
+    layer = "cbf" if opts.cbf else "no_cbf"
+    env_kwargs = {} if opts.cbf else {opts.layer_keyword: False}
+    env = make_env(opts.task, **env_kwargs)
+    rows: list[dict[str, Any]] = []
+    seen: list[np.ndarray] = []
+    try:
+        obs_shape, n_actions = check_spaces(env)
+        if int(np.prod(obs_shape)) != policy.obs_dim or n_actions != policy.n_actions:
+            raise ValueError(f"{weights}: policy takes {policy.obs_shape} -> {policy.n_actions} actions, "
+                             f"task {opts.task!r} has {obs_shape} -> {n_actions}")
+        last_print = time.perf_counter()
+        for i in range(opts.episodes):
+            seed = opts.seed0 + i
+            obs, info = env.reset(seed=seed)
+            reward, steps, terminated, truncated = 0.0, 0, False, False
+            while not (terminated or truncated) and steps < opts.max_steps:
+                if len(seen) < 1000 and steps % 5 == 0:
+                    seen.append(np.asarray(obs, np.float32).reshape(-1))
+                obs, r, terminated, truncated, info = env.step(policy.act(obs))
+                reward += float(r)
+                steps += 1
+            rows.append({"seed": seed, "reward": round(reward, 6), "steps": steps,
+                         "success": bool(info["success"]) if "success" in info else None,
+                         "collision": bool(info["collision"]) if "collision" in info else None,
+                         "terminated": bool(terminated), "truncated": bool(truncated or not terminated)})
+            if opts.progress and (time.perf_counter() - last_print > 5.0 or i + 1 == opts.episodes):
+                last_print = time.perf_counter()
+                print(f"eval {layer}: {i + 1}/{opts.episodes} episodes", file=sys.stderr, flush=True)
+    finally:
+        env.close()
+
+    results = {
+        "task": opts.task, "env_id": resolve_task(opts.task), "weights": str(weights), "layer": layer,
+        "env_kwargs": env_kwargs, "seeds": [opts.seed0, opts.seed0 + opts.episodes - 1],
+        "summary": summarize(rows, layer),
+        "inference": inference_times(policy, np.stack(seen)) if opts.timing and seen else None,
+        "episodes": rows,
+    }
+    out = Path(opts.out) if opts.out is not None else weights.parent / f"eval_{layer}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    results["path"] = str(out)
+    if opts.update_card:
+        card_path = weights.parent / "model_card.json"
+        if not card_path.exists():
+            raise ValueError(f"--update-card: no model card at {card_path}")
+        card = json.loads(card_path.read_text())
+        if card.get("weights") != weights.name:
+            raise ValueError(f"--update-card: {card_path} describes {card.get('weights')!r}, not {weights.name!r}")
+        card.setdefault("evaluation", {})[layer] = results["summary"]
+        write_model_card(weights.parent, card)
+    return results
+
+
+def summarize(rows: list[dict[str, Any]], layer: str) -> dict[str, Any]:
+    n = len(rows)
+    succ = [r["success"] for r in rows if r["success"] is not None]
+    coll = [r["collision"] for r in rows if r["collision"] is not None]
+    return {
+        "layer": layer, "episodes": n,
+        "successes": sum(succ) if succ else None,
+        "success_rate": round(sum(succ) / len(succ), 4) if succ else None,
+        "collisions": sum(coll) if coll else None,
+        "mean_reward": round(float(np.mean([r["reward"] for r in rows])), 4),
+        "mean_steps": round(float(np.mean([r["steps"] for r in rows])), 2),
+        "truncated": sum(r["truncated"] for r in rows),
+    }
+
+
+def format_table(summaries: list[dict[str, Any]]) -> str:
+    """One row per summary (e.g. with and without the CBF layer)."""
+    head = f"{'layer':<8} {'episodes':>8} {'success':>9} {'collisions':>10} {'mean reward':>12} {'mean steps':>10}"
+    lines = [head, "-" * len(head)]
+    for s in summaries:
+        rate = "-" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"
+        coll = "-" if s["collisions"] is None else str(s["collisions"])
+        layer = {"cbf": "CBF on", "no_cbf": "CBF off"}.get(s["layer"], s["layer"])
+        lines.append(f"{layer:<8} {s['episodes']:>8d} {rate:>9} {coll:>10} {s['mean_reward']:>12.2f} "
+                     f"{s['mean_steps']:>10.1f}")
+    return "\n".join(lines)
+
+
+__all__ = ["CBF_KEYWORD", "EvalOptions", "evaluate", "summarize", "format_table"]

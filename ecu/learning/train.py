@@ -1,0 +1,392 @@
+"""``rig train TASK``: train a DQN or DDQN agent (:mod:`ecu.learning.agents`) on a gymnasium task.
+
+One run writes into its folder:
+
+- ``episodes.csv``: one row per episode (reward, steps, loss mean, mean Q(s, a) over the episode's
+  learning steps, epsilon at its end, success and collision from the final ``info``);
+- ``learning.csv``: one row per ``log_every`` learning steps (loss mean/min/max, mean Q, epsilon);
+- ``reward.png``, ``episode_steps.png``, ``loss.png``, ``mean_q.png``: the training curves per
+  episode (as the seed's figs. 4.11 and 4.22);
+- ``checkpoints/step_XXXXXXXX.pt``: torch state dicts (online and target nets, Adam) every
+  ``checkpoint_every`` steps and at the end;
+- ``policy.npz``: the final online net for :class:`~ecu.learning.agents.NumpyPolicy`;
+- ``model_card.json`` and ``model_card.md``: settings, seed, CPU time, curves, inference time and
+  the evaluation (:mod:`ecu.learning.evaluate`) when one was run.
+
+The run is repeatable: the seed fixes torch's RNG (the nets' initial weights), one numpy Generator
+(exploration and minibatch sampling) and the environment's first reset; torch runs on one thread
+with deterministic kernels.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+# Short names for the rig's tasks; any other gymnasium id is used as it is.
+TASKS: dict[str, str] = {
+    "grid": "vve-rig/UnicycleGrid-v0",
+    "lane2": "vve-rig/LaneChange2-v0",
+    "lane3": "vve-rig/LaneChange3-v0",
+    "crosswalk": "vve-rig/CrosswalkBrake-v0",
+    "cartpole": "CartPole-v1",
+}
+
+CURVES = {"reward": "reward.png", "episode_steps": "episode_steps.png", "loss": "loss.png", "mean_q": "mean_q.png"}
+EPISODE_FIELDS = ["episode", "end_step", "reward", "steps", "loss_mean", "mean_q", "epsilon", "success",
+                  "collision", "terminated", "truncated"]
+LEARNING_FIELDS = ["learn_step", "env_step", "loss_mean", "loss_min", "loss_max", "mean_q", "epsilon"]
+
+
+def resolve_task(task: str) -> str:
+    """The gymnasium id of ``task`` (an alias of :data:`TASKS` or an id)."""
+    return TASKS.get(task, task)
+
+
+def make_env(task: str, **kwargs: Any):
+    """``gymnasium.make`` of the task, after the rig's environments are registered.
+
+    ``ValueError`` names the task when the id is unknown or the environment refuses a keyword.
+    """
+    import gymnasium as gym   # the vve-rig/ ids are registered by ecu.learning, imported with this module
+    env_id = resolve_task(task)
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.Error as exc:
+        raise ValueError(f"task {task!r} ({env_id}): {exc}; aliases: "
+                         + ", ".join(f"{k} = {v}" for k, v in TASKS.items())) from exc
+    except TypeError as exc:
+        raise ValueError(f"task {task!r} ({env_id}) does not take {sorted(kwargs)}: {exc}") from exc
+
+
+def check_spaces(env) -> tuple[tuple[int, ...], int]:
+    """(observation shape, number of actions); ``ValueError`` unless Box observations and Discrete actions."""
+    from gymnasium import spaces
+    if not isinstance(env.observation_space, spaces.Box):
+        raise ValueError(f"{env.spec.id if env.spec else env}: DQN needs Box observations, "
+                         f"got {env.observation_space}")
+    if not isinstance(env.action_space, spaces.Discrete) or env.action_space.start != 0:
+        raise ValueError(f"{env.spec.id if env.spec else env}: DQN needs Discrete actions from 0, "
+                         f"got {env.action_space}")
+    return tuple(int(s) for s in env.observation_space.shape), int(env.action_space.n)
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    task: str
+    seed: int
+    steps: int = 300_000
+    out: Path | None = None
+    preset: str = "ddqn"
+    overrides: Mapping[str, Any] = field(default_factory=dict)   # AgentConfig fields
+    checkpoint_every: int = 50_000      # environment steps
+    log_every: int = 100                # learning steps per learning.csv row
+    eval_episodes: int = 0              # > 0: evaluate the final policy (with the env's defaults) for the card
+    eval_seed0: int = 10_000
+    plots: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"--seed must be a whole number >= 0, got {self.seed!r}")
+        for name in ("steps", "checkpoint_every", "log_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.eval_episodes < 0:
+            raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    env_id: str
+    steps: int
+    episodes: list[dict]
+    losses: np.ndarray          # every learning step's loss, in order
+    cpu_time_s: float
+    wall_time_s: float
+    card: dict
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.steps / max(self.wall_time_s, 1e-9)
+
+
+def default_out(task: str, preset: str, seed: int) -> Path:
+    name = task.replace("/", "_").replace(":", "_")
+    return Path("runs") / f"train-{name}-{preset}-s{seed}-{datetime.now():%Y%m%d-%H%M%S}"
+
+
+def _flag(info: Mapping[str, Any], key: str) -> int | str:
+    return int(bool(info[key])) if key in info else ""
+
+
+class _Progress:
+    def __init__(self, enabled: bool, total: int) -> None:
+        self.enabled, self.total = enabled, total
+        self.tty = sys.stderr.isatty()
+        self.last = 0.0
+
+    def __call__(self, step: int, episodes: int, rewards: list[float], eps: float, rate: float,
+                 final: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not final and (now - self.last < (0.5 if self.tty else 10.0)):
+            return
+        self.last = now
+        recent = rewards[-20:]
+        mean = f"{np.mean(recent):8.2f}" if recent else "       -"
+        line = (f"step {step:>8d}/{self.total}  episodes {episodes:>6d}  mean reward (last 20) {mean}  "
+                f"eps {eps:5.3f}  {rate:7.0f} steps/s")
+        if self.tty:
+            print("\r" + line, end="\n" if final else "", file=sys.stderr, flush=True)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+
+def train(opts: TrainOptions) -> TrainResult:
+    """Train, log, plot, export and write the model card (see the module docstring)."""
+    import torch
+    from ecu.learning.agents import DQNAgent, ReplayBuffer, agent_config, epsilon_at, seed_everything
+
+    config = agent_config(opts.preset, opts.overrides)
+    env_id = resolve_task(opts.task)
+    out = Path(opts.out) if opts.out is not None else default_out(opts.task, opts.preset, opts.seed)
+    seed_everything(opts.seed)
+    env = make_env(opts.task)
+    try:
+        obs_shape, n_actions = check_spaces(env)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "checkpoints").mkdir(exist_ok=True)
+        rng = np.random.default_rng(opts.seed)
+        agent = DQNAgent(obs_shape, n_actions, config, opts.seed)
+        buffer = ReplayBuffer(config.buffer_size, agent.obs_dim)
+        progress = _Progress(opts.progress, opts.steps)
+
+        losses = np.zeros(opts.steps, np.float64)
+        n_learn = 0
+        episodes: list[dict] = []
+        ep_rewards: list[float] = []
+        ep_reward, ep_steps, ep_loss, ep_q, ep_learn = 0.0, 0, 0.0, 0.0, 0
+        win_loss: list[float] = []
+        win_q: list[float] = []
+        checkpoints: list[str] = []
+
+        with open(out / "episodes.csv", "w", newline="") as f_ep, open(out / "learning.csv", "w", newline="") as f_ln:
+            ep_log = csv.DictWriter(f_ep, EPISODE_FIELDS)
+            ep_log.writeheader()
+            ln_log = csv.DictWriter(f_ln, LEARNING_FIELDS)
+            ln_log.writeheader()
+
+            obs, _ = env.reset(seed=opts.seed)
+            env.action_space.seed(opts.seed)
+            cpu0, wall0 = time.process_time(), time.perf_counter()
+            for step in range(opts.steps):
+                eps = epsilon_at(config, step)
+                action = agent.act(obs, eps, rng)
+                next_obs, reward, terminated, truncated, info = env.step(action)
+                buffer.add(obs, action, reward, next_obs, terminated)
+                ep_reward += float(reward)
+                ep_steps += 1
+                done_steps = step + 1
+
+                if (done_steps >= config.warmup_steps and done_steps % config.train_every == 0
+                        and len(buffer) >= config.batch_size):
+                    loss, q = agent.learn(buffer.sample(config.batch_size, rng))
+                    losses[n_learn] = loss
+                    n_learn += 1
+                    ep_loss += loss
+                    ep_q += q
+                    ep_learn += 1
+                    win_loss.append(loss)
+                    win_q.append(q)
+                    if len(win_loss) == opts.log_every:
+                        ln_log.writerow({"learn_step": n_learn, "env_step": done_steps,
+                                         "loss_mean": f"{np.mean(win_loss):.6g}", "loss_min": f"{min(win_loss):.6g}",
+                                         "loss_max": f"{max(win_loss):.6g}", "mean_q": f"{np.mean(win_q):.6g}",
+                                         "epsilon": f"{eps:.4f}"})
+                        win_loss.clear()
+                        win_q.clear()
+
+                if terminated or truncated:
+                    row = {"episode": len(episodes) + 1, "end_step": done_steps, "reward": ep_reward,
+                           "steps": ep_steps, "loss_mean": ep_loss / ep_learn if ep_learn else math.nan,
+                           "mean_q": ep_q / ep_learn if ep_learn else math.nan, "epsilon": eps,
+                           "success": _flag(info, "success"), "collision": _flag(info, "collision"),
+                           "terminated": int(terminated), "truncated": int(truncated)}
+                    episodes.append(row)
+                    ep_rewards.append(ep_reward)
+                    ep_log.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+                    ep_reward, ep_steps, ep_loss, ep_q, ep_learn = 0.0, 0, 0.0, 0.0, 0
+                    obs, _ = env.reset()
+                else:
+                    obs = next_obs
+
+                if done_steps % opts.checkpoint_every == 0 or done_steps == opts.steps:
+                    path = out / "checkpoints" / f"step_{done_steps:08d}.pt"
+                    torch.save({**agent.state_dict(), "step": done_steps, "seed": opts.seed, "env_id": env_id}, path)
+                    checkpoints.append(str(path.relative_to(out)))
+                progress(done_steps, len(episodes), ep_rewards, eps,
+                         done_steps / max(time.perf_counter() - wall0, 1e-9), final=done_steps == opts.steps)
+            cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
+    finally:
+        env.close()
+
+    losses = losses[:n_learn]
+    meta = {"task": opts.task, "env_id": env_id, "preset": opts.preset, "seed": opts.seed, "steps": opts.steps}
+    weights = agent.export(out / "policy.npz", meta)
+    card = _model_card(opts, config, env_id, obs_shape, n_actions, episodes, n_learn, cpu_s, wall_s,
+                       checkpoints, weights, buffer)
+    result = TrainResult(out, env_id, opts.steps, episodes, losses, cpu_s, wall_s, card)
+    if opts.plots:
+        plot_curves(episodes, out, title=f"{opts.task} {opts.preset} seed {opts.seed}")
+        card["curves"] = dict(CURVES)
+    if opts.eval_episodes:
+        from ecu.learning.evaluate import EvalOptions, evaluate
+        res = evaluate(EvalOptions(task=opts.task, weights=weights, episodes=opts.eval_episodes,
+                                   seed0=opts.eval_seed0, out=out / "eval_cbf.json", progress=False))
+        card["evaluation"] = {res["layer"]: res["summary"]}
+    write_model_card(out, card)
+    return result
+
+
+def _model_card(opts: TrainOptions, config, env_id: str, obs_shape, n_actions: int, episodes: list[dict],
+                n_learn: int, cpu_s: float, wall_s: float, checkpoints: list[str], weights: Path, buffer) -> dict:
+    import gymnasium
+    import torch
+    from ecu.learning.agents import NumpyPolicy, inference_times
+
+    policy = NumpyPolicy.load(weights)
+    sample = np.random.default_rng(opts.seed).choice(len(buffer), size=min(len(buffer), 500), replace=False)
+    timing = inference_times(policy, buffer.obs[sample])
+    last = episodes[-100:]
+
+    def rate(key: str) -> float | None:
+        vals = [e[key] for e in last if e[key] != ""]
+        return round(float(np.mean(vals)), 4) if vals else None
+
+    return {
+        "task": opts.task, "env_id": env_id, "preset": opts.preset, "seed": opts.seed,
+        "settings": config.as_dict(), "overrides": {k: (list(v) if isinstance(v, tuple) else v)
+                                                     for k, v in opts.overrides.items()},
+        "observation_shape": list(obs_shape), "n_actions": n_actions,
+        "training": {"steps": opts.steps, "episodes": len(episodes), "learning_steps": n_learn,
+                     "cpu_time_s": round(cpu_s, 2), "wall_time_s": round(wall_s, 2),
+                     "steps_per_s": round(opts.steps / max(wall_s, 1e-9), 1),
+                     "last_100_episodes": {"mean_reward": round(float(np.mean([e["reward"] for e in last])), 3)
+                                           if last else None,
+                                           "mean_steps": round(float(np.mean([e["steps"] for e in last])), 2)
+                                           if last else None,
+                                           "success_rate": rate("success"), "collision_rate": rate("collision")}},
+        "weights": weights.name, "weights_bytes": weights.stat().st_size,
+        "checkpoints": checkpoints, "logs": {"episodes": "episodes.csv", "learning": "learning.csv"},
+        "curves": {}, "inference": timing, "evaluation": {},
+        "command": _command(opts),
+        "versions": {"python": platform.python_version(), "torch": torch.__version__,
+                     "gymnasium": gymnasium.__version__, "numpy": np.__version__},
+        "created": datetime.now().isoformat(timespec="seconds"),
+    }
+
+
+def _command(opts: TrainOptions) -> str:
+    parts = ["rig", "train", opts.task, "--seed", str(opts.seed), "--steps", str(opts.steps), "--preset", opts.preset]
+    for k, v in opts.overrides.items():
+        parts += ["--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}"]
+    return " ".join(parts)
+
+
+def plot_curves(episodes: list[dict], out: Path, title: str = "") -> dict[str, str]:
+    """The four training curves per episode, each with a moving average; returns the file names."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = np.arange(1, len(episodes) + 1)
+    series = {
+        "reward": ("episode reward", [e["reward"] for e in episodes]),
+        "episode_steps": ("steps per episode", [e["steps"] for e in episodes]),
+        "loss": ("mean loss (MSE) per episode", [e["loss_mean"] for e in episodes]),
+        "mean_q": ("mean Q(s, a) per episode", [e["mean_q"] for e in episodes]),
+    }
+    for key, (label, values) in series.items():
+        y = np.asarray(values, np.float64)
+        fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=100)
+        ax.plot(ep, y, lw=0.6, alpha=0.5, label=label)
+        window = max(1, min(50, len(y) // 10))
+        ok = np.isfinite(y)
+        if window > 1 and ok.sum() >= window:
+            yy = y[ok]
+            ma = np.convolve(yy, np.ones(window) / window, mode="valid")
+            ax.plot(ep[ok][window - 1:], ma, lw=1.6, label=f"moving average ({window})")
+        if key == "loss" and np.nanmin(y, initial=np.inf) > 0:
+            ax.set_yscale("log")
+        ax.set_xlabel("episode")
+        ax.set_ylabel(label)
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / CURVES[key])
+        plt.close(fig)
+    return dict(CURVES)
+
+
+def write_model_card(out: Path, card: dict) -> None:
+    """``model_card.json`` and its Markdown rendering ``model_card.md`` in ``out``."""
+    (out / "model_card.json").write_text(json.dumps(card, indent=2) + "\n")
+    (out / "model_card.md").write_text(render_model_card(card))
+
+
+def _or_dash(value) -> str:
+    return "-" if value is None else str(value)
+
+
+def render_model_card(card: dict) -> str:
+    tr = card["training"]
+    last = tr["last_100_episodes"]
+    lines = [f"# Model card: {card['preset'].upper()} on {card['task']} (`{card['env_id']}`), seed {card['seed']}", "",
+             f"Weights: `{card['weights']}` ({card['weights_bytes']} bytes; "
+             f"observation {card['observation_shape']}, {card['n_actions']} actions). "
+             "Load with `ecu.learning.agents.NumpyPolicy.load(path)`; `act(obs) -> int`.", "",
+             f"Reproduce: `{card['command']}`", "", "## Settings", "", "| setting | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in card["settings"].items()]
+    lines += ["", "## Training", "",
+              f"- steps: {tr['steps']}, episodes: {tr['episodes']}, learning steps: {tr['learning_steps']}",
+              f"- CPU time: {tr['cpu_time_s']} s (time.process_time), wall time: {tr['wall_time_s']} s, "
+              f"{tr['steps_per_s']} steps/s",
+              f"- last 100 episodes: mean reward {last['mean_reward']}, mean steps {last['mean_steps']}, "
+              f"success rate {_or_dash(last['success_rate'])}, collision rate {_or_dash(last['collision_rate'])}",
+              f"- logs: `{card['logs']['episodes']}` (per episode), `{card['logs']['learning']}` (per learning steps)",
+              ""]
+    for key, name in card.get("curves", {}).items():
+        lines.append(f"![{key}]({name})")
+    inf = card.get("inference")
+    if inf:
+        lines += ["", "## Inference time per decision (one observation, one CPU thread)", "",
+                  "| runtime | median [us] | p99 [us] |", "|---|---|---|",
+                  f"| numpy | {inf['numpy']['median_us']} | {inf['numpy']['p99_us']} |",
+                  f"| torch | {inf['torch']['median_us']} | {inf['torch']['p99_us']} |", "",
+                  f"{inf['decisions']} decisions each; torch / numpy (median): {inf['torch_over_numpy_median']}"]
+    lines += ["", "## Evaluation", ""]
+    if card.get("evaluation"):
+        from ecu.learning.evaluate import format_table
+        lines += ["```", format_table(list(card["evaluation"].values())), "```"]
+    else:
+        lines.append(f"Not run yet: `rig eval {card['task']} --weights {card['weights']} --update-card` "
+                     "(and again with `--no-cbf`).")
+    lines += ["", f"Versions: {card['versions']}; created {card['created']}.", ""]
+    return "\n".join(lines)
+
+
+__all__ = ["TASKS", "resolve_task", "make_env", "check_spaces", "TrainOptions", "TrainResult", "train",
+           "plot_curves", "write_model_card", "render_model_card"]
