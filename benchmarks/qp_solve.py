@@ -64,7 +64,7 @@ import math
 import sys
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -522,8 +522,10 @@ def run_benchmark(steps: int = 1000, obstacles: Sequence[int] = (1, 5, 10, 20), 
         _progress(f"{n_obs} obstacles (max_objects {mo}): recording {steps} QP steps ...")
         seq, counts = record_sequence(n_obs, steps, params, seed=seed + n_obs)
         _progress(f"  {counts['episodes']} episodes; timing the filter ...")
-        filt = time_filter(params, seq, warm)
-        builder = HocbfSafetyFilter(params)
+        filt = time_filter(replace(params, solver="osqp"), seq, warm)
+        _progress("  timing the filter's exact solver ...")
+        ex = time_filter(replace(params, solver="exact"), seq, warm)
+        builder = HocbfSafetyFilter(replace(params, solver="osqp"))
         data = [qp_data(builder, s) for s in seq]
         exact = [exact_qp_solution(d) for d in data]
         scale = np.array([d.scale for d in data])
@@ -560,13 +562,22 @@ def run_benchmark(steps: int = 1000, obstacles: Sequence[int] = (1, 5, 10, 20), 
                 entry["cvxpy"][f"{name}_{solver.lower()}"] = fig
         _progress("  OSQP diagnostics ...")
         entry["osqp_diagnostics"] = osqp_diagnostics(data, exact, params, n_obs, warm)
+        ex_solved = ex["status"] == 1
+        entry["exact"] = _stats_us(ex["solve_ns"][ex_solved])
+        entry["exact_update"] = _timing(ex["wall_ns"][ex_solved], ex["cpu_ns"][ex_solved])
+        entry["exact_solved_steps"] = int(np.count_nonzero(ex_solved))
+        entry["exact_vs_exact"] = _diffs(ex["u"], u_exact, scale, ex_solved)
+        entry["exact_ratio_median"] = {v: entry["cvxpy"][f"{v}_osqp"]["median_us"] / entry["exact"]["median_us"]
+                                       for v in ("rebuild", "param")}
         osqp_ratios = [entry["cvxpy"][f"{v}_osqp"]["ratio_median"] for v in ("rebuild", "param")]
         cpu_p99 = entry["osqp_diagnostics"]["filter"]["cpu_p99_us"]
         entry["targets"] = {
             "osqp_p99_under_100us": bool(entry["osqp"]["p99_us"] < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
             # the same on thread CPU time (the replica of the filter's set-up): without preemption
             "osqp_cpu_p99_under_100us": bool(cpu_p99 < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
-            "osqp_20x_faster_than_cvxpy_median": bool(min(osqp_ratios) >= SPEEDUP_TARGET)}
+            "osqp_20x_faster_than_cvxpy_median": bool(min(osqp_ratios) >= SPEEDUP_TARGET),
+            "exact_p99_under_100us": bool(entry["exact"]["p99_us"] < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
+            "exact_20x_faster_than_cvxpy_median": bool(min(entry["exact_ratio_median"].values()) >= SPEEDUP_TARGET)}
         entry["wall_time_s"] = time.perf_counter() - t_start
         out["results"].append(entry)
         _progress(f"  done in {entry['wall_time_s']:.1f} s")
@@ -590,6 +601,15 @@ def format_table(out: dict) -> str:
         lines.append(f"{e['obstacles']:>4} {e['rows']:>4} {e['qp_solved_steps']:>4}/{e['steps']:<4} | "
                      f"{mp(e['osqp'])} | {mp(e['filter_update'])} | {mp(rb)} | {mp(pa)} | "
                      f"{rb['ratio_median']:11.1f}x {pa['ratio_median']:9.1f}x")
+    lines += ["", "the filter's exact solver (solver = \"exact\", ecu/controllers/qp2d.py), the rig's default: "
+              "wall time in us, median / p99",
+              f"{'obst':>4} {'solved':>9} | {'exact solve':>13} | {'filter update':>13} | {'rebuild/exact':>13} "
+              f"{'param/exact':>11} | {'|dz| to exact':>13}"]
+    for e in out["results"]:
+        r = e["exact_ratio_median"]
+        lines.append(f"{e['obstacles']:>4} {e['exact_solved_steps']:>4}/{e['steps']:<4} | {mp(e['exact'])} | "
+                     f"{mp(e['exact_update'])} | {r['rebuild']:12.1f}x {r['param']:10.1f}x | "
+                     f"{e['exact_vs_exact']['z']:13.1e}")
     lines += ["", "every cvxpy variant (wall and thread-CPU time in us, median / p99) and its largest difference "
               "in z = S u (m/s^2-like) to the filter's command and to the exact solution"]
     lines.append(f"{'obst':>4} {'variant':<17} {'wall':>13} {'cpu':>13} {'ratio':>7} {'|dz| filter':>11} "
@@ -631,6 +651,10 @@ def format_table(out: dict) -> str:
                      f"({e['osqp_diagnostics']['filter']['cpu_p99_us']:.0f} us); >= {SPEEDUP_TARGET:.0f}x faster "
                      f"than both cvxpy-OSQP variants at the median: "
                      f"{'met' if t['osqp_20x_faster_than_cvxpy_median'] else 'MISSED'}")
+        lines.append(f"  {e['obstacles']:>2} obstacles: exact solver p99 < {OSQP_TARGET_P99_US:.0f} us: "
+                     f"{verdict(t['exact_p99_under_100us'])} ({e['exact']['p99_us']:.0f} us); >= "
+                     f"{SPEEDUP_TARGET:.0f}x faster than both cvxpy-OSQP variants at the median: "
+                     f"{'met' if t['exact_20x_faster_than_cvxpy_median'] else 'MISSED'}")
     return "\n".join(lines)
 
 

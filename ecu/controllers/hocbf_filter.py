@@ -123,6 +123,7 @@ from ecu.interfaces import EgoState, MotionCommand, TrackedObject
 _STATUS_NO_QP = 0.0
 _STATUS_BAD_INPUT = -1.0
 _STATUS_UNSATISFIABLE_ROW = -2.0
+_STATUS_EXACT_INFEASIBLE = -4.0  # solver "exact": no input meets every row
 _ROW_NORM_EPS = 1e-9
 
 
@@ -164,6 +165,9 @@ class HocbfParams:
     eps_rel: float = 1e-4
     max_iter: int = 1000  # bounds the worst case (about 1 ms); MAX_ITER_REACHED -> fallback
     feasibility_tol: float = 1e-3  # accepted violation of a unit-norm row [m/s^2-like units]
+    # "osqp" (ADMM, warm-started, data updated in place) or "exact" (ecu.controllers.qp2d: the
+    # projection onto the constraint polygon, no iterations: no tail in the solve time)
+    solver: str = "exact"
 
     def __post_init__(self) -> None:
         check_finite_fields(
@@ -178,6 +182,8 @@ class HocbfParams:
             raise ValueError("HocbfParams.accel_min_mps2 must be < 0")
         if self.steer_max_rad >= math.pi / 2:
             raise ValueError("HocbfParams.steer_max_rad must be < pi/2")
+        if self.solver not in ("osqp", "exact"):
+            raise ValueError(f"HocbfParams.solver must be 'osqp' or 'exact', got {self.solver!r}")
         if self.weight_yaw_rate == 0.0 and self.weight_lat_accel == 0.0:
             raise ValueError("HocbfParams: weight_yaw_rate and weight_lat_accel must not both be 0")
 
@@ -420,6 +426,8 @@ class HocbfSafetyFilter:
         if np.any((norm <= _ROW_NORM_EPS) & (rows.b > 0.0)):
             return self._fallback(nominal, debug, _STATUS_UNSATISFIABLE_ROW)
         Px, q, scale = self.cost(v, u_nom)
+        if p.solver == "exact":
+            return self._finish_exact(rows, lo, hi, scale, u_nom, w_nom, v, nominal, debug)
         k = self._assemble(rows, lo, hi, scale)
         t0 = time.perf_counter()
         self._prob.update(Px=Px, q=q, Ax=self._Ax, l=self._l, u=self._u)
@@ -441,6 +449,41 @@ class HocbfSafetyFilter:
             self._warm_from_nominal = True
             return self._fallback(nominal, debug, float(status))
         self._warm_from_nominal = False
+        debug["n_active"] = float(np.count_nonzero(slack <= 10.0 * p.feasibility_tol))
+        a_cmd, w_cmd = float(x[0]), float(x[1])
+        if abs(w_cmd - w_nom) <= 1e-6 * (1.0 + abs(w_nom)):
+            steer = nominal.steer_rad
+        else:
+            steer = steer_from_yaw_rate(w_cmd, v, p.wheelbase_m, p.steer_min_speed_mps)
+        steer = min(max(steer, -p.steer_max_rad), p.steer_max_rad)
+        debug.update(yaw_rate_cmd_radps=w_cmd, accel_mps2=a_cmd, steer_rad=steer)
+        return MotionCommand(a_cmd, steer), debug
+
+    def _finish_exact(self, rows: BarrierRows, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray,
+                      u_nom: np.ndarray, w_nom: float, v: float, nominal: MotionCommand,
+                      debug: dict) -> tuple[MotionCommand, dict]:
+        """The same QP solved exactly (``ecu.controllers.qp2d``): the input bounds become four
+        more rows of the polygon; an empty polygon is the fallback (status -4)."""
+        from ecu.controllers.qp2d import project_onto_polygon
+        p = self.params
+        Gz = rows.G / scale
+        norm = np.hypot(Gz[:, 0], Gz[:, 1])
+        use = norm > _ROW_NORM_EPS
+        G, b = Gz[use] / norm[use, None], rows.b[use] / norm[use]
+        lo_z, hi_z = lo * scale, hi * scale
+        A = np.vstack((G, [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]))
+        c = np.concatenate((b, [lo_z[0], -hi_z[0], lo_z[1], -hi_z[1]]))
+        t0 = time.perf_counter()
+        z, checked = project_onto_polygon(u_nom * scale, A, c)
+        debug["solve_time_us"] = (time.perf_counter() - t0) * 1e6
+        debug["qp_candidates"] = float(checked)
+        if z is None:
+            return self._fallback(nominal, debug, _STATUS_EXACT_INFEASIBLE)
+        debug["qp_status"] = 1.0
+        x = np.clip(z / scale, lo, hi)
+        slack = G @ (x * scale) - b
+        if not np.all(slack >= -p.feasibility_tol):
+            return self._fallback(nominal, debug, _STATUS_EXACT_INFEASIBLE)
         debug["n_active"] = float(np.count_nonzero(slack <= 10.0 * p.feasibility_tol))
         a_cmd, w_cmd = float(x[0]), float(x[1])
         if abs(w_cmd - w_nom) <= 1e-6 * (1.0 + abs(w_nom)):

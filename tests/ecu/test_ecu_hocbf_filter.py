@@ -236,14 +236,15 @@ def test_nominal_is_returned_unchanged_when_no_object_is_near():
     assert all(isinstance(v, float) and math.isfinite(v) for v in dbg.values())
 
 
-def test_infeasible_problem_falls_back_to_maximum_braking_with_nominal_steering():
-    filt = HocbfSafetyFilter(None)
+@pytest.mark.parametrize("solver, infeasible_status", [("osqp", 3.0), ("exact", -4.0)])
+def test_infeasible_problem_falls_back_to_maximum_braking_with_nominal_steering(solver, infeasible_status):
+    filt = HocbfSafetyFilter({"solver": solver})
     ego = EgoState(0.0, 0.0, 0.0, 0.0, 12.0)
     nominal = MotionCommand(0.5, 0.05)
     out, dbg = filt.update(ego, nominal, [_obj(7.0, 0.0)])  # pedestrian 7 m ahead at 12 m/s
     assert out == MotionCommand(-8.0, 0.05)
     assert dbg["fallback"] == 1.0 and dbg["intervened"] == 1.0
-    assert dbg["qp_status"] == 3.0  # OSQP primal infeasible
+    assert dbg["qp_status"] == infeasible_status  # OSQP primal infeasible / no point meets every row
     # the filter recovers once the situation is solvable again
     out, dbg = filt.update(EgoState(0.1, 0.0, 0.0, 0.0, 5.0), nominal, [_obj(12.0, 0.0)])
     assert dbg["fallback"] == 0.0 and dbg["qp_status"] == 1.0
@@ -290,7 +291,7 @@ def test_osqp_is_set_up_once_and_updated_in_place(monkeypatch):
         return real_setup(self, *a, **k)
 
     monkeypatch.setattr(osqp.OSQP, "setup", count_setup)
-    filt = HocbfSafetyFilter({"max_objects": 4})
+    filt = HocbfSafetyFilter({"max_objects": 4, "solver": "osqp"})
     assert calls["setup"] == 1
     prob = filt._prob
     real_update = prob.update
@@ -324,3 +325,23 @@ def test_params_are_checked():
     with pytest.raises(ValueError, match="ego_circles"):
         HocbfParams(ego_circles=2.5)
     assert HocbfSafetyFilter({"margin_m": 0.5}).params.margin_m == 0.5
+
+
+def test_the_exact_solver_and_osqp_give_the_same_command():
+    """Random crossing and standing objects: both solvers' commands agree to OSQP's accuracy and
+    meet every row (the exact one to rounding)."""
+    rng = np.random.default_rng(11)
+    exact, admm = HocbfSafetyFilter({"solver": "exact"}), HocbfSafetyFilter({"solver": "osqp"})
+    solved = 0
+    for k in range(300):
+        ego = EgoState(0.01 * k, 0.0, 0.0, rng.uniform(-0.1, 0.1), rng.uniform(3.0, 15.0), rng.uniform(-0.1, 0.1))
+        objs = [_obj(rng.uniform(6.0, 40.0), rng.uniform(-6.0, 6.0), rng.uniform(-5, 5), rng.uniform(-5, 5), oid=i)
+                for i in range(int(rng.integers(1, 6)))]
+        nominal = MotionCommand(rng.uniform(-1.0, 2.0), rng.uniform(-0.1, 0.1))
+        a, da = exact.update(ego, nominal, objs)
+        b, db = admm.update(ego, nominal, objs)
+        if da["qp_status"] == 1.0 and db["qp_status"] == 1.0:
+            solved += 1
+            assert a.accel_mps2 == pytest.approx(b.accel_mps2, abs=2e-3)
+            assert da["yaw_rate_cmd_radps"] == pytest.approx(db["yaw_rate_cmd_radps"], abs=2e-3)
+    assert solved > 50

@@ -119,7 +119,11 @@ def test_short_run_structure_and_agreement(bench, tmp_path, capsys):
         assert diag["filter"]["rows"] == e["rows"] and diag["rows_for_n_objects"]["rows"] == 2 + 9 * n
         assert diag["filter"]["iter_median"] >= 1 and diag["filter"]["max_err_exact_z"] <= TOL_Z
         assert set(e["targets"]) == {"osqp_p99_under_100us", "osqp_cpu_p99_under_100us",
-                                     "osqp_20x_faster_than_cvxpy_median"}
+                                     "osqp_20x_faster_than_cvxpy_median", "exact_p99_under_100us",
+                                     "exact_20x_faster_than_cvxpy_median"}
+        # the exact solver: the same commands as the exact reference, on every step it solved
+        assert e["exact_solved_steps"] >= e["qp_solved_steps"] - 1 and e["exact_vs_exact"]["z"] <= 1e-6
+        assert e["exact"]["median_us"] > 0.0
         assert isinstance(e["targets"]["osqp_p99_under_100us"], bool)
         assert isinstance(e["targets"]["osqp_cpu_p99_under_100us"], bool)
         assert f"\n   {n}   92 " in table  # one row per obstacle count in the main table
