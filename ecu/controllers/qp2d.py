@@ -44,9 +44,10 @@ def project_onto_polygon(z0: np.ndarray, A: np.ndarray, c: np.ndarray,
     ok = np.abs(det) > _DET_EPS
     ci = c[viol][:, None]
     cj = c[None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         vx = (ci * aj[..., 1] - cj * ai[..., 1]) / det
         vy = (ai[..., 0] * cj - aj[..., 0] * ci) / det
+    ok &= np.isfinite(vx) & np.isfinite(vy)  # nearly parallel rows far out: no usable vertex
     verts = np.stack((vx[ok], vy[ok]), axis=1)
     d_verts = np.hypot(verts[:, 0] - z0[0], verts[:, 1] - z0[1])
     cand = np.concatenate((feet, verts))

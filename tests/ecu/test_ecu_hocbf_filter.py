@@ -345,3 +345,29 @@ def test_the_exact_solver_and_osqp_give_the_same_command():
             assert a.accel_mps2 == pytest.approx(b.accel_mps2, abs=2e-3)
             assert da["yaw_rate_cmd_radps"] == pytest.approx(db["yaw_rate_cmd_radps"], abs=2e-3)
     assert solved > 50
+
+
+def test_the_exact_projection_is_the_nearest_feasible_point():
+    """qp2d against a brute force on a fine grid, on random polygons (some empty)."""
+    from ecu.controllers.qp2d import project_onto_polygon
+    rng = np.random.default_rng(5)
+    grid = np.stack(np.meshgrid(np.linspace(-6, 6, 601), np.linspace(-6, 6, 601)), -1).reshape(-1, 2)
+    empty = 0
+    for _ in range(40):
+        m = int(rng.integers(1, 8))
+        ang = rng.uniform(0, 2 * np.pi, m)
+        A = np.stack((np.cos(ang), np.sin(ang)), 1)
+        c = rng.uniform(-3.0, 1.5, m)
+        z0 = rng.uniform(-3, 3, 2)
+        z, _ = project_onto_polygon(z0, A, c)
+        inside = np.all(grid @ A.T >= c - 1e-12, axis=1)
+        if not inside.any():
+            empty += 1
+            continue
+        best = grid[inside][np.argmin(np.linalg.norm(grid[inside] - z0, axis=1))]
+        assert z is not None and np.all(A @ z >= c - 1e-9)
+        assert np.linalg.norm(z - z0) <= np.linalg.norm(best - z0) + 1e-9   # nothing feasible is nearer
+    assert 0 < 40 - empty
+    # parallel rows far apart: an empty polygon is None
+    z, _ = project_onto_polygon(np.zeros(2), np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([1.0, 0.0]))
+    assert z is None
