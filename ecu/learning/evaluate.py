@@ -77,7 +77,12 @@ def evaluate(opts: EvalOptions) -> dict[str, Any]:
             rows.append({"seed": seed, "reward": round(reward, 6), "steps": steps,
                          "success": bool(info["success"]) if "success" in info else None,
                          "collision": bool(info["collision"]) if "collision" in info else None,
-                         "terminated": bool(terminated), "truncated": bool(truncated or not terminated)})
+                         "terminated": bool(terminated), "truncated": bool(truncated or not terminated),
+                         # the task's own end-of-episode flags and figures (crosswalk: busy, stopped...)
+                         "info": {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+                                  for k, v in info.items()
+                                  if isinstance(v, (bool, int, float, np.bool_, np.integer, np.floating))
+                                  and k not in ("success", "collision")}})
             if opts.progress and (time.perf_counter() - last_print > 5.0 or i + 1 == opts.episodes):
                 last_print = time.perf_counter()
                 print(f"eval {layer}: {i + 1}/{opts.episodes} episodes", file=sys.stderr, flush=True)
@@ -107,6 +112,14 @@ def evaluate(opts: EvalOptions) -> dict[str, Any]:
     return results
 
 
+def crosswalk_finding(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The crosswalk done-when: in every episode whose crosswalk was occupied the ego stopped
+    before it and never entered it while occupied."""
+    busy = [r for r in rows if r.get("info", {}).get("crosswalk_occupied")]
+    held = [r for r in busy if r["info"].get("stopped_before_crosswalk") and not r["info"].get("entered_while_occupied")]
+    return {"occupied_episodes": len(busy), "stopped_before_in": len(held), "holds": len(held) == len(busy) > 0}
+
+
 def summarize(rows: list[dict[str, Any]], layer: str) -> dict[str, Any]:
     n = len(rows)
     succ = [r["success"] for r in rows if r["success"] is not None]
@@ -119,6 +132,8 @@ def summarize(rows: list[dict[str, Any]], layer: str) -> dict[str, Any]:
         "mean_reward": round(float(np.mean([r["reward"] for r in rows])), 4),
         "mean_steps": round(float(np.mean([r["steps"] for r in rows])), 2),
         "truncated": sum(r["truncated"] for r in rows),
+        **({"crosswalk": crosswalk_finding(rows)}
+           if any("crosswalk_occupied" in r.get("info", {}) for r in rows) else {}),
     }
 
 
@@ -132,6 +147,10 @@ def format_table(summaries: list[dict[str, Any]]) -> str:
         layer = {"cbf": "CBF on", "no_cbf": "CBF off"}.get(s["layer"], s["layer"])
         lines.append(f"{layer:<8} {s['episodes']:>8d} {rate:>9} {coll:>10} {s['mean_reward']:>12.2f} "
                      f"{s['mean_steps']:>10.1f}")
+        cw = s.get("crosswalk")
+        if cw:
+            lines.append(f"{'':<8} crosswalk occupied in {cw['occupied_episodes']} episodes: stopped before it in "
+                         f"{cw['stopped_before_in']} ({'every one' if cw['holds'] else 'NOT every one'})")
     return "\n".join(lines)
 
 

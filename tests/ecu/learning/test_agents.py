@@ -206,6 +206,20 @@ def test_the_same_seed_reproduces_the_first_1000_losses_exactly(tmp_path):
     assert not np.array_equal(a.losses[:1000], c.losses[:1000])
 
 
+def test_the_same_seed_reproduces_the_first_1000_losses_on_the_lane_change_task(tmp_path):
+    """The rig's own task (vehicle model, ECU low level, CBF filter): 2000 steps, losses from
+    learning step 1 (after the 1000 warm-up steps) on, bit for bit."""
+    import ecu.learning  # noqa: F401 - registers the tasks
+
+    def run(name: str):
+        return train(TrainOptions(task="lane3", seed=3, steps=2000, preset="ddqn", out=tmp_path / name,
+                                  plots=False, progress=False))
+
+    a, b = run("a"), run("b")
+    assert len(a.losses) >= 1000
+    np.testing.assert_array_equal(a.losses[:1000], b.losses[:1000])
+
+
 def test_dqn_learns_cartpole_within_5000_steps(tmp_path):
     r = train(TrainOptions(task="CartPole-v1", seed=0, steps=5000, preset="dqn", out=tmp_path,
                            overrides={"eps_decay_steps": 2500}, plots=False, progress=False))
