@@ -29,36 +29,42 @@ _BATCH = 16
 def project_onto_polygon(z0: np.ndarray, A: np.ndarray, c: np.ndarray,
                          tol: float = FEASIBILITY_TOL) -> tuple[np.ndarray | None, int]:
     """The nearest point to ``z0`` (2,) with ``A z >= c`` (A (m, 2) unit rows, c (m,)), and the
-    number of candidates checked (0 when z0 itself is feasible); (None, n) if infeasible."""
+    number of candidates checked (0 when z0 itself is feasible); (None, n) if infeasible.
+
+    The feet are checked first (one product for all of them): the nearest feasible foot, at
+    distance d1, is the answer unless a feasible vertex lies nearer, so only the vertices nearer
+    than d1 are checked, nearest first."""
     r = c - A @ z0                      # > 0: violated at z0
     viol = np.flatnonzero(r > tol)
     if len(viol) == 0:
         return z0, 0
-    # single-row candidates: feet of the perpendiculars onto the violated rows
-    feet = z0 + r[viol, None] * A[viol]
-    d_feet = r[viol]
-    # vertex candidates: each violated row with every other row
+    feet = z0 + r[viol, None] * A[viol]             # feet of the perpendiculars onto the violated rows
+    feet_ok = np.all(feet @ A.T >= c - tol, axis=1)
+    d1 = float(np.min(r[viol][feet_ok])) if feet_ok.any() else np.inf
+    best = feet[np.flatnonzero(feet_ok)[np.argmin(r[viol][feet_ok])]] if feet_ok.any() else None
+    checked = len(viol)
+    if len(viol) == 1 and best is not None:
+        return best.copy(), checked     # one violated row and its foot feasible: no vertex is nearer
+    # vertex candidates: each violated row with every other row, nearer than the best foot
     ai = A[viol][:, None, :]                        # (v, 1, 2)
     aj = A[None, :, :]                              # (1, m, 2)
     det = ai[..., 0] * aj[..., 1] - ai[..., 1] * aj[..., 0]       # (v, m)
-    ok = np.abs(det) > _DET_EPS
     ci = c[viol][:, None]
     cj = c[None, :]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         vx = (ci * aj[..., 1] - cj * ai[..., 1]) / det
         vy = (ai[..., 0] * cj - aj[..., 0] * ci) / det
-    ok &= np.isfinite(vx) & np.isfinite(vy)  # nearly parallel rows far out: no usable vertex
-    verts = np.stack((vx[ok], vy[ok]), axis=1)
-    d_verts = np.hypot(verts[:, 0] - z0[0], verts[:, 1] - z0[1])
-    cand = np.concatenate((feet, verts))
-    dist = np.concatenate((d_feet, d_verts))
-    order = np.argsort(dist, kind="stable")
-    checked = 0
-    for start in range(0, len(order), _BATCH):
-        idx = order[start:start + _BATCH]
-        pts = cand[idx]
-        feasible = np.all(pts @ A.T >= c - tol, axis=1)
-        checked += len(idx)
-        if feasible.any():
-            return pts[int(np.argmax(feasible))].copy(), checked
-    return None, checked
+        dist = np.hypot(vx - z0[0], vy - z0[1])
+    near = (np.abs(det) > _DET_EPS) & np.isfinite(dist) & (dist < d1)
+    if near.any():
+        dv = dist[near]
+        verts = np.stack((vx[near], vy[near]), axis=1)
+        order = np.argsort(dv, kind="stable")
+        for start in range(0, len(order), _BATCH):
+            idx = order[start:start + _BATCH]
+            pts = verts[idx]
+            feasible = np.all(pts @ A.T >= c - tol, axis=1)
+            checked += len(idx)
+            if feasible.any():
+                return pts[int(np.argmax(feasible))].copy(), checked
+    return (None if best is None else best.copy()), checked
