@@ -30,6 +30,7 @@ SLOTS: tuple[str, ...] = ("decision", "lateral", "longitudinal", "safety")
 REGISTRY: dict[str, dict[str, str]] = {
     "decision": {
         "none": "ecu.controllers.decision:FollowRouteDecision",
+        "ddqn_lane_change": "ecu.controllers.ddqn_decision:DdqnLaneChangeDecision",
     },
     "lateral": {
         "pure_pursuit": "ecu.controllers.route_following:PurePursuitController",

@@ -17,7 +17,7 @@ PROTOCOLS = {"decision": interfaces.DecisionMaker, "lateral": interfaces.Lateral
 
 def test_slots_and_names():
     assert SLOTS == ("decision", "lateral", "longitudinal", "safety")
-    assert "none" in known_controllers("decision")
+    assert known_controllers("decision") == ["ddqn_lane_change", "none"]
     assert known_controllers("lateral") == ["cdob_pid", "pid", "pure_pursuit"]
     assert known_controllers("longitudinal") == ["speed_pi"]
     assert known_controllers("safety") == ["hocbf_qp", "hoclf_hocbf_qp", "none"]
