@@ -449,15 +449,7 @@ class HocbfSafetyFilter:
             self._warm_from_nominal = True
             return self._fallback(nominal, debug, float(status))
         self._warm_from_nominal = False
-        debug["n_active"] = float(np.count_nonzero(slack <= 10.0 * p.feasibility_tol))
-        a_cmd, w_cmd = float(x[0]), float(x[1])
-        if abs(w_cmd - w_nom) <= 1e-6 * (1.0 + abs(w_nom)):
-            steer = nominal.steer_rad
-        else:
-            steer = steer_from_yaw_rate(w_cmd, v, p.wheelbase_m, p.steer_min_speed_mps)
-        steer = min(max(steer, -p.steer_max_rad), p.steer_max_rad)
-        debug.update(yaw_rate_cmd_radps=w_cmd, accel_mps2=a_cmd, steer_rad=steer)
-        return MotionCommand(a_cmd, steer), debug
+        return self._command(x, slack, w_nom, v, nominal, debug)
 
     def _finish_exact(self, rows: BarrierRows, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray,
                       u_nom: np.ndarray, w_nom: float, v: float, nominal: MotionCommand,
@@ -484,6 +476,13 @@ class HocbfSafetyFilter:
         slack = G @ (x * scale) - b
         if not np.all(slack >= -p.feasibility_tol):
             return self._fallback(nominal, debug, _STATUS_EXACT_INFEASIBLE)
+        return self._command(x, slack, w_nom, v, nominal, debug)
+
+    def _command(self, x: np.ndarray, slack: np.ndarray, w_nom: float, v: float, nominal: MotionCommand,
+                 debug: dict) -> tuple[MotionCommand, dict]:
+        """The solved u = [a, w] as a command: w back to a steering angle (the nominal angle kept
+        when w was not changed), clamped; ``slack`` (rows' margins) counts the binding rows."""
+        p = self.params
         debug["n_active"] = float(np.count_nonzero(slack <= 10.0 * p.feasibility_tol))
         a_cmd, w_cmd = float(x[0]), float(x[1])
         if abs(w_cmd - w_nom) <= 1e-6 * (1.0 + abs(w_nom)):
