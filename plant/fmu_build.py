@@ -35,6 +35,7 @@ import time
 import uuid
 import zipfile
 from pathlib import Path
+from typing import Callable
 from xml.sax.saxutils import quoteattr
 
 MODEL_IDENTIFIER = "VehicleSingleTrack"
@@ -321,30 +322,36 @@ def build_fmu(out_path: Path, work_dir: Path | None = None) -> Path:
     return out_path
 
 
+def build_once(target: Path, build: Callable[[Path], None]) -> Path:
+    """``target``, built first with ``build(target)`` unless it exists: under a lock file in its
+    folder, so that concurrent processes (parallel rig runs, tests) build a cache entry once."""
+    if target.is_file():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with open(target.parent / ".lock", "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not target.is_file():  # another process may have built it while we waited
+                build(target)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return target
+
+
 def ensure_fmu(cache_dir: Path | None = None) -> Path:
     """Path of the cached FMU, building it first if this key has not been built yet."""
     root = Path(cache_dir) if cache_dir is not None else default_cache_root()
-    target_dir = root / build_key()
-    fmu = target_dir / FMU_FILENAME
-    if fmu.is_file():
-        return fmu
-    target_dir.mkdir(parents=True, exist_ok=True)
-    with open(target_dir / ".lock", "a+") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            if fmu.is_file():  # another process built it while we waited
-                return fmu
-            t0 = time.perf_counter()
-            with tempfile.TemporaryDirectory(dir=target_dir, prefix=".build-") as tmp:
-                partial = Path(tmp) / FMU_FILENAME
-                build_fmu(partial, work_dir=Path(tmp) / "work")
-                with open(partial, "rb") as fh:
-                    os.fsync(fh.fileno())
-                os.replace(partial, fmu)
-            log.info("built %s in %.2f s", fmu, time.perf_counter() - t0)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-    return fmu
+
+    def build(fmu: Path) -> None:
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory(dir=fmu.parent, prefix=".build-") as tmp:
+            partial = Path(tmp) / FMU_FILENAME
+            build_fmu(partial, work_dir=Path(tmp) / "work")
+            with open(partial, "rb") as fh:
+                os.fsync(fh.fileno())
+            os.replace(partial, fmu)
+        log.info("built %s in %.2f s", fmu, time.perf_counter() - t0)
+    return build_once(root / build_key() / FMU_FILENAME, build)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,7 +29,6 @@ about 25 times slower.
 from __future__ import annotations
 
 import ctypes
-import fcntl
 import functools
 import hashlib
 import logging
@@ -148,19 +147,8 @@ def ensure_library() -> Path:
         key = build_key()
     except FmuBuildError as exc:
         raise VehicleModelError(str(exc)) from exc
-    target_dir = cache_root() / key
-    lib = target_dir / _LIB
-    if lib.is_file():
-        return lib
-    target_dir.mkdir(parents=True, exist_ok=True)
-    with open(target_dir / ".lock", "a+") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            if not lib.is_file():
-                _build(lib)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-    return lib
+    from plant.fmu_build import build_once
+    return build_once(cache_root() / key / _LIB, _build)
 
 
 @functools.lru_cache(maxsize=None)
