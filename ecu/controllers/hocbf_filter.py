@@ -202,6 +202,42 @@ def circle_cover(length_m: float, width_m: float, n: int) -> tuple[np.ndarray, f
     return offsets, math.hypot(0.5 * seg, 0.5 * width_m)
 
 
+def select_nearest_objects(ego: EgoState, objects: Sequence[TrackedObject], ego_length_m: float,
+                           ego_width_m: float, max_range_m: float, max_objects: int) -> list[TrackedObject]:
+    """Objects predicted to ``ego.t_s`` whose gap to the ego (centre distance less both half
+    diagonals) is at most ``max_range_m``, the nearest ``max_objects`` first."""
+    half_diag_ego = 0.5 * math.hypot(ego_length_m, ego_width_m)
+    ranked = []
+    for obj in objects:
+        o = obj.predicted(ego.t_s)
+        gap = math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m) - half_diag_ego - 0.5 * math.hypot(o.length_m, o.width_m)
+        if gap <= max_range_m:
+            ranked.append((gap, o))
+    ranked.sort(key=lambda item: item[0])
+    return [o for _, o in ranked[:max_objects]]
+
+
+def object_circle_covers(objects: Sequence[TrackedObject], max_object_circles: int) -> tuple[np.ndarray, ...]:
+    """Circle covers of ``objects``: centres (M, 2), velocities (M, 2), radii (M,) and object
+    index (M,) of all M object circles, each object covered along its longer side by
+    n_o = clamp(ceil(long / short), 1, ``max_object_circles``) circles (:func:`circle_cover`)."""
+    centres, vels, radii, index = [], [], [], []
+    for i, o in enumerate(objects):
+        long_m, short_m, axis_yaw = o.length_m, o.width_m, o.yaw_rad
+        if short_m > long_m:
+            long_m, short_m, axis_yaw = short_m, long_m, axis_yaw + 0.5 * math.pi
+        n_o = min(max_object_circles, max(1, math.ceil(long_m / max(short_m, 1e-6) - 1e-9)))
+        offsets, r_o = circle_cover(long_m, short_m, n_o)
+        cx, cy = math.cos(axis_yaw), math.sin(axis_yaw)
+        for off in offsets:
+            centres.append((o.x_m + off * cx, o.y_m + off * cy))
+            vels.append((o.vx_mps, o.vy_mps))
+            radii.append(r_o)
+            index.append(i)
+    return (np.array(centres, dtype=float).reshape(-1, 2), np.array(vels, dtype=float).reshape(-1, 2),
+            np.array(radii, dtype=float), np.array(index, dtype=int))
+
+
 @dataclass(frozen=True)
 class BarrierRows:
     """The HOCBF rows ``G u >= b`` of one tick, before scaling.
@@ -290,38 +326,11 @@ class HocbfSafetyFilter:
     def select_objects(self, ego: EgoState, objects: Sequence[TrackedObject]) -> list[TrackedObject]:
         """Objects predicted to ``ego.t_s``, within ``max_range_m``, nearest ``max_objects`` first."""
         p = self.params
-        half_diag_ego = 0.5 * math.hypot(p.ego_length_m, p.ego_width_m)
-        ranked = []
-        for obj in objects:
-            o = obj.predicted(ego.t_s)
-            gap = math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m) - half_diag_ego \
-                - 0.5 * math.hypot(o.length_m, o.width_m)
-            if gap <= p.max_range_m:
-                ranked.append((gap, o))
-        ranked.sort(key=lambda item: item[0])
-        return [o for _, o in ranked[:p.max_objects]]
+        return select_nearest_objects(ego, objects, p.ego_length_m, p.ego_width_m, p.max_range_m, p.max_objects)
 
     def object_circles(self, objects: Sequence[TrackedObject]) -> tuple[np.ndarray, ...]:
-        """Circle covers of ``objects``: centres (M, 2), velocities (M, 2), radii (M,) and object
-        index (M,) of all M object circles (each object on its longer side, see the docstring)."""
-        p = self.params
-        centres, vels, radii, index = [], [], [], []
-        for i, o in enumerate(objects):
-            long_m, short_m, axis_yaw = o.length_m, o.width_m, o.yaw_rad
-            if short_m > long_m:
-                long_m, short_m, axis_yaw = short_m, long_m, axis_yaw + 0.5 * math.pi
-            n_o = min(p.max_object_circles, max(1, math.ceil(long_m / max(short_m, 1e-6) - 1e-9)))
-            seg = long_m / n_o
-            r_o = math.hypot(0.5 * seg, 0.5 * short_m)
-            cx, cy = math.cos(axis_yaw), math.sin(axis_yaw)
-            for j in range(n_o):
-                off = -0.5 * long_m + (j + 0.5) * seg
-                centres.append((o.x_m + off * cx, o.y_m + off * cy))
-                vels.append((o.vx_mps, o.vy_mps))
-                radii.append(r_o)
-                index.append(i)
-        return (np.array(centres, dtype=float).reshape(-1, 2), np.array(vels, dtype=float).reshape(-1, 2),
-                np.array(radii, dtype=float), np.array(index, dtype=int))
+        """Circle covers of ``objects`` (see :func:`object_circle_covers`)."""
+        return object_circle_covers(objects, self.params.max_object_circles)
 
     def barrier_rows(self, ego: EgoState, objects: Sequence[TrackedObject]) -> BarrierRows:
         """HOCBF rows ``G u >= b`` for every (ego circle, object circle) pair of ``objects``

@@ -164,7 +164,7 @@ import osqp
 import scipy.sparse as sp
 
 from ecu.controllers import check_finite_fields, params_from_dict
-from ecu.controllers.hocbf_filter import circle_cover
+from ecu.controllers.hocbf_filter import circle_cover, object_circle_covers, select_nearest_objects
 from ecu.interfaces import EgoState, MotionCommand, TrackedObject
 from plant import vehicle_model as vm
 from plant.vehicle_params import VehicleParams
@@ -545,36 +545,19 @@ class HoclfHocbfQp:
     def select_objects(self, ego: EgoState, objects: Sequence[TrackedObject]) -> list[TrackedObject]:
         """Objects predicted to ``ego.t_s``, within ``max_range_m``, nearest ``max_objects`` first."""
         p = self.params
-        half_diag_ego = 0.5 * math.hypot(p.ego_length_m, p.ego_width_m)
-        ranked = []
-        for obj in objects:
-            o = obj.predicted(ego.t_s)
-            gap = math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m) - half_diag_ego - 0.5 * math.hypot(o.length_m, o.width_m)
-            if gap <= p.max_range_m:
-                ranked.append((gap, o))
-        ranked.sort(key=lambda item: item[0])
-        return [o for _, o in ranked[:p.max_objects]]
+        return select_nearest_objects(ego, objects, p.ego_length_m, p.ego_width_m, p.max_range_m, p.max_objects)
 
     def _fill_pairs(self, ego: EgoState, objects: Sequence[TrackedObject]) -> int:
         """Write the (ego circle, object circle) pairs into Q, Vo, D, S (ego circle major); returns
         how many are in use. Each object is covered along its longer side like in ``hocbf_filter``."""
         p = self.params
-        circles = []
-        for o in objects:
-            long_m, short_m, axis_yaw = o.length_m, o.width_m, o.yaw_rad
-            if short_m > long_m:
-                long_m, short_m, axis_yaw = short_m, long_m, axis_yaw + 0.5 * math.pi
-            n_o = min(p.max_object_circles, max(1, math.ceil(long_m / max(short_m, 1e-6) - 1e-9)))
-            offsets, r_o = circle_cover(long_m, short_m, n_o)
-            cx, cy = math.cos(axis_yaw), math.sin(axis_yaw)
-            for off in offsets:
-                circles.append((o.x_m + off * cx, o.y_m + off * cy, o.vx_mps, o.vy_mps, r_o))
+        centres, vels, radii, _ = object_circle_covers(objects, p.max_object_circles)
         k = 0
         d_extra = self._ego_radius + p.min_distance_m + p.margin_m
         for s_k in self._ego_offsets:
-            for qx, qy, vx, vy, r_o in circles:
-                self._Q[k] = (qx, qy)
-                self._Vo[k] = (vx, vy)
+            for q, v_o, r_o in zip(centres, vels, radii):
+                self._Q[k] = q
+                self._Vo[k] = v_o
                 self._D[k] = d_extra + r_o
                 self._S[k] = s_k
                 k += 1
