@@ -328,16 +328,20 @@ class Supervisor:
             timeout = ACK_TIMEOUT_S if k < 10 else HANG_TIMEOUT_S
             t_tick = time.monotonic()
             deadline = t_tick + timeout
-            for n in pending:
-                seen = self._main_thread(n)
-                if seen is not None:
-                    self._cpu_seen[n] = seen[1]
+            sampled = False
             while pending:
                 try:
                     key, payload = acks_q.get(timeout=0.05)
                 except queue.Empty:
                     self._drain_health()
                     self._check_alive()
+                    if not sampled and time.monotonic() - t_tick > timeout / 2:
+                        # a slow tick: note the CPU time now, so that the deadline can tell busy from stuck
+                        sampled = True
+                        for n in pending:
+                            seen = self._main_thread(n)
+                            if seen is not None:
+                                self._cpu_seen[n] = seen[1]
                     if time.monotonic() > deadline and pending <= self._busy(pending, t_tick):
                         deadline = time.monotonic() + HANG_TIMEOUT_S  # all still working: wait on
                     if time.monotonic() > deadline:
