@@ -192,17 +192,12 @@ class _VveEgoSource:
     GNSS_STALE_PERIODS = 3  # no epoch for three GNSS periods: the vehicle state is stale
 
     def __init__(self, cfg: RunConfig, proc: "EcuProcess") -> None:
-        from rig.vve import transform_from_options
-        from transport.gnss_link import GnssLinkEnd
+        from rig.vve import open_gnss_input
         from transport.gnss_trace import FixQuality
-        from virtual_env.gnss_pose import GnssPoseTracker
         vve = cfg.options["vve"]
         self.proc = proc
-        self.link = GnssLinkEnd(UdpEndpoint(cfg.udp_address("ecu_gnss"), cfg.udp_address("gnss_ecu")), "ecu",
-                                vve["rate_hz"])
+        self.link, self.tracker = open_gnss_input(cfg, "ecu")
         proc.readers.append(self.link)
-        self.tracker = GnssPoseTracker(transform_from_options(vve), vve["utc_tod_at_start_s"],
-                                       vve["start_heading_rad"])
         self.min_quality = FixQuality[vve["min_quality"]]
         self.timeout_s = float(vve["fix_lost_timeout_s"])
         self.wheelbase_m = 4.0

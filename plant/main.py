@@ -56,17 +56,10 @@ class PlantProcess(RigProcess):
         vve = cfg.options.get("vve")
         if vve and vve["mode"] == "closed_loop":  # the plant plays the real car, seen through its receiver
             from plant.rtk_receiver import RtkNoiseModel, RtkReceiver
-            from rig.vve import transform_from_options
-            from transport.gnss_link import GnssSender
-            from transport.links import build_impairments
-            from transport.udp_link import UdpEndpoint
+            from rig.vve import open_gnss_sender, transform_from_options
             self.rtk = RtkReceiver(transform_from_options(vve), vve["utc_tod_at_start_s"],
                                    RtkNoiseModel(**vve["noise"]), cfg.seed)
-            imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
-            self.gnss = GnssSender(
-                {dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
-                 for dest in ("ecu", "world")},
-                self.sent, self.record, {link[5:]: imp for link, imp in imps.items()})
+            self.gnss = open_gnss_sender(cfg, self.sent, self.record)
 
     def _take_commands(self) -> None:
         st = self.can.latest.pop("SteeringCommand", None)

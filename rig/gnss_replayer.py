@@ -14,10 +14,7 @@ import sys
 
 from rig.process_loop import RigProcess, process_main
 from rig.run_config import RunConfig
-from rig.vve import segment_fixes
-from transport.gnss_link import GnssSender
-from transport.links import build_impairments
-from transport.udp_link import UdpEndpoint
+from rig.vve import open_gnss_sender, segment_fixes
 
 log = logging.getLogger("gnss")
 
@@ -30,11 +27,7 @@ class GnssReplayerProcess(RigProcess):
         vve = cfg.options["vve"]
         self.fixes = segment_fixes(vve)
         self.t0_tod_s = self.fixes[0].t_s
-        imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
-        self.sender = GnssSender(
-            {dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
-             for dest in ("ecu", "world")},
-            self.sent, self.record, {link[5:]: imp for link, imp in imps.items()})
+        self.sender = open_gnss_sender(cfg, self.sent, self.record)
         self.next_index = 0
         self.quality_sent: dict[str, int] = {}
         log.info("replaying %d fixes from %s", len(self.fixes), vve["trace"])

@@ -329,7 +329,7 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
     # The ego's route is the replayed path (densified 1 Hz fixes are fine for the metrics)
     route = tuple((float(x), float(y)) for x, y in path[:, 1:3])
     sc_vve = replace(sc, ego=replace(sc.ego, route_m=route, start_speed_mps=float(seg[0].speed_mps or 0.0)))
-    actors, moved = place_actors(replace(sc, ego=replace(sc.ego, route_m=sc.ego.route_m)), path[:, 1:3])
+    actors, moved = place_actors(sc, path[:, 1:3])  # against the scenario's own route
     sc_vve = replace(sc_vve, actors=actors)
     t_first = fixes[0].t_s
     rate_hz = 1.0 / float(np.median(np.diff([f.t_s for f in seg])))
@@ -351,6 +351,30 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
         "trace_read": asdict(stats),
     }
     return sc_vve, vve
+
+
+def open_gnss_sender(cfg, sent: dict, record):
+    """The run's GNSS stream out (the replayer's, or the closed-loop plant's): one socket per
+    destination (``gnss_<dest>`` to ``<dest>_gnss``), with the ``gnss-<dest>`` impairments."""
+    from transport.gnss_link import GnssSender
+    from transport.links import build_impairments
+    from transport.udp_link import UdpEndpoint
+    imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
+    return GnssSender({dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
+                       for dest in ("ecu", "world")},
+                      sent, record, {link[5:]: imp for link, imp in imps.items()})
+
+
+def open_gnss_input(cfg, dest: str):
+    """``dest``'s ("ecu" or "world") GNSS link end and the pose tracker that places its fixes in
+    the virtual world with the run's one transform."""
+    from transport.gnss_link import GnssLinkEnd
+    from transport.udp_link import UdpEndpoint
+    from virtual_env.gnss_pose import GnssPoseTracker
+    vve = cfg.options["vve"]
+    link = GnssLinkEnd(UdpEndpoint(cfg.udp_address(f"{dest}_gnss"), cfg.udp_address(f"gnss_{dest}")), dest,
+                       vve["rate_hz"])
+    return link, GnssPoseTracker(transform_from_options(vve), vve["utc_tod_at_start_s"], vve["start_heading_rad"])
 
 
 def transform_from_options(vve: dict) -> FrameTransform:

@@ -33,15 +33,9 @@ class WorldProcess(RigProcess):
         self.readers = [self.udp]
         self.gnss = None
         if "vve" in cfg.options:  # the ego is the real car: its pose comes from its GNSS fixes
-            from rig.vve import transform_from_options
-            from transport.gnss_link import GnssLinkEnd
-            from virtual_env.gnss_pose import GnssPoseTracker
-            vve = cfg.options["vve"]
-            self.gnss = GnssLinkEnd(UdpEndpoint(cfg.udp_address("world_gnss"), cfg.udp_address("gnss_world")),
-                                    "world", vve["rate_hz"])
+            from rig.vve import open_gnss_input
+            self.gnss, self.tracker = open_gnss_input(cfg, "world")
             self.readers.append(self.gnss)
-            self.tracker = GnssPoseTracker(transform_from_options(vve), vve["utc_tod_at_start_s"],
-                                           vve["start_heading_rad"])
         self.list_id = 0
         self.ego_stale = False
         self.ego_stale_episodes = 0
