@@ -48,9 +48,12 @@ replays it to every solver, one solver at a time:
 Timing: ``time.perf_counter_ns`` and ``time.thread_time_ns`` (the filter's own ``solve_time_us``
 uses ``time.perf_counter``), ``gc`` disabled during the timed passes, a warm-up before each.
 Reports median and p99 in microseconds and the ratio of the medians cvxpy / OSQP, and checks two
-targets (reported, not asserted: this is a shared machine): OSQP p99 < 100 us for <= 5 obstacles
-(on the filter's wall time, and on the CPU time of the diagnostics' replica of its set-up), OSQP
->= 20x faster than each cvxpy-OSQP variant at the median. The filter is built with
+targets (reported, not asserted: this is a shared machine): p99 < 100 us for <= 5 obstacles and
+>= 20x faster than each cvxpy-OSQP variant at the median, for OSQP (on the filter's wall time, and
+on the CPU time of the diagnostics' replica of its set-up) and for the filter's exact solver
+(``solver = "exact"``, the default; timed compiled, ``exact_backend = "c"``, as the ECU runs it,
+and in its numpy form for comparison; the compiled call covers the row scaling, the bounds, the
+projection and the saturation, the numpy column the projection alone). The filter is built with
 ``max_objects = max(N, 10)`` (10 is the default the ECU runs with, so the QP has its deployed,
 padded row count ``2 + max_objects * 9``); ``--max-objects`` sets another value (never below N).
 Progress goes to stderr.
@@ -523,8 +526,9 @@ def run_benchmark(steps: int = 1000, obstacles: Sequence[int] = (1, 5, 10, 20), 
         seq, counts = record_sequence(n_obs, steps, params, seed=seed + n_obs)
         _progress(f"  {counts['episodes']} episodes; timing the filter ...")
         filt = time_filter(replace(params, solver="osqp"), seq, warm)
-        _progress("  timing the filter's exact solver ...")
-        ex = time_filter(replace(params, solver="exact"), seq, warm)
+        _progress("  timing the filter's exact solver (compiled, and its numpy form) ...")
+        ex = time_filter(replace(params, solver="exact", exact_backend="c"), seq, warm)
+        ex_np = time_filter(replace(params, solver="exact", exact_backend="numpy"), seq, warm)
         builder = HocbfSafetyFilter(replace(params, solver="osqp"))
         data = [qp_data(builder, s) for s in seq]
         exact = [exact_qp_solution(d) for d in data]
@@ -567,6 +571,11 @@ def run_benchmark(steps: int = 1000, obstacles: Sequence[int] = (1, 5, 10, 20), 
         entry["exact_update"] = _timing(ex["wall_ns"][ex_solved], ex["cpu_ns"][ex_solved])
         entry["exact_solved_steps"] = int(np.count_nonzero(ex_solved))
         entry["exact_vs_exact"] = _diffs(ex["u"], u_exact, scale, ex_solved)
+        np_solved = ex_np["status"] == 1
+        entry["exact_numpy"] = _stats_us(ex_np["solve_ns"][np_solved])
+        entry["exact_numpy_update"] = _timing(ex_np["wall_ns"][np_solved], ex_np["cpu_ns"][np_solved])
+        entry["exact_numpy_solved_steps"] = int(np.count_nonzero(np_solved))
+        entry["exact_numpy_vs_exact"] = _diffs(ex_np["u"], u_exact, scale, np_solved)
         entry["exact_ratio_median"] = {v: entry["cvxpy"][f"{v}_osqp"]["median_us"] / entry["exact"]["median_us"]
                                        for v in ("rebuild", "param")}
         osqp_ratios = [entry["cvxpy"][f"{v}_osqp"]["ratio_median"] for v in ("rebuild", "param")]
@@ -601,15 +610,16 @@ def format_table(out: dict) -> str:
         lines.append(f"{e['obstacles']:>4} {e['rows']:>4} {e['qp_solved_steps']:>4}/{e['steps']:<4} | "
                      f"{mp(e['osqp'])} | {mp(e['filter_update'])} | {mp(rb)} | {mp(pa)} | "
                      f"{rb['ratio_median']:11.1f}x {pa['ratio_median']:9.1f}x")
-    lines += ["", "the filter's exact solver (solver = \"exact\", ecu/controllers/qp2d.py), the rig's default: "
+    lines += ["", "the filter's exact solver (solver = \"exact\", the rig's default), compiled (qp2d.c, one call: "
+              "row scaling, bounds, projection, saturation) and in numpy (qp2d.py, the projection alone): "
               "wall time in us, median / p99",
-              f"{'obst':>4} {'solved':>9} | {'exact solve':>13} | {'filter update':>13} | {'rebuild/exact':>13} "
-              f"{'param/exact':>11} | {'|dz| to exact':>13}"]
+              f"{'obst':>4} {'solved':>9} | {'exact (C)':>13} | {'filter update':>13} | {'rebuild/exact':>13} "
+              f"{'param/exact':>11} | {'|dz| to exact':>13} | {'exact (numpy)':>13} | {'filter update':>13}"]
     for e in out["results"]:
         r = e["exact_ratio_median"]
         lines.append(f"{e['obstacles']:>4} {e['exact_solved_steps']:>4}/{e['steps']:<4} | {mp(e['exact'])} | "
                      f"{mp(e['exact_update'])} | {r['rebuild']:12.1f}x {r['param']:10.1f}x | "
-                     f"{e['exact_vs_exact']['z']:13.1e}")
+                     f"{e['exact_vs_exact']['z']:13.1e} | {mp(e['exact_numpy'])} | {mp(e['exact_numpy_update'])}")
     lines += ["", "every cvxpy variant (wall and thread-CPU time in us, median / p99) and its largest difference "
               "in z = S u (m/s^2-like) to the filter's command and to the exact solution"]
     lines.append(f"{'obst':>4} {'variant':<17} {'wall':>13} {'cpu':>13} {'ratio':>7} {'|dz| filter':>11} "

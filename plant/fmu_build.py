@@ -35,7 +35,7 @@ import time
 import uuid
 import zipfile
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 from xml.sax.saxutils import quoteattr
 
 MODEL_IDENTIFIER = "VehicleSingleTrack"
@@ -336,6 +336,20 @@ def build_once(target: Path, build: Callable[[Path], None]) -> Path:
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
     return target
+
+
+def compile_shared_library(target: Path, work: Path, sources: Sequence[str], extra_flags: Sequence[str] = ()) -> None:
+    """Compile C ``sources`` (names in ``work``) into the shared library ``target`` with the
+    build's compiler and flags (written in ``work`` first, then moved into place)."""
+    out = target.name
+    cmd = [_CC, *_CFLAGS, *extra_flags, "-I.", *sources, "-o", out, "-lm"]
+    try:
+        res = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env={**os.environ, "LC_ALL": "C"})
+    except OSError as exc:
+        raise FmuBuildError(f"cannot run {_CC}: {exc}") from exc
+    if res.returncode != 0:
+        raise FmuBuildError(f"compiling {out} failed ({' '.join(cmd)}):\n{res.stderr}")
+    os.replace(work / out, target)
 
 
 def ensure_fmu(cache_dir: Path | None = None) -> Path:

@@ -168,6 +168,9 @@ class HocbfParams:
     # "osqp" (ADMM, warm-started, data updated in place) or "exact" (ecu.controllers.qp2d: the
     # projection onto the constraint polygon, no iterations: no tail in the solve time)
     solver: str = "exact"
+    # the exact solver's implementation: "c" (qp2d.c, compiled once), "numpy", or "auto" (c when
+    # it can be compiled here, else numpy with a warning); both give the same solution
+    exact_backend: str = "auto"
 
     def __post_init__(self) -> None:
         check_finite_fields(
@@ -184,6 +187,8 @@ class HocbfParams:
             raise ValueError("HocbfParams.steer_max_rad must be < pi/2")
         if self.solver not in ("osqp", "exact"):
             raise ValueError(f"HocbfParams.solver must be 'osqp' or 'exact', got {self.solver!r}")
+        if self.exact_backend not in ("auto", "c", "numpy"):
+            raise ValueError(f"HocbfParams.exact_backend must be 'auto', 'c' or 'numpy', got {self.exact_backend!r}")
         if self.weight_yaw_rate == 0.0 and self.weight_lat_accel == 0.0:
             raise ValueError("HocbfParams: weight_yaw_rate and weight_lat_accel must not both be 0")
 
@@ -264,6 +269,15 @@ class HocbfSafetyFilter:
         self._rows_per_object = p.ego_circles * p.max_object_circles
         self.n_rows = 2 + p.max_objects * self._rows_per_object
         self._setup_qp()
+        self._exact_qp = None  # qp2d.FilterQp when the exact solver runs compiled
+        if p.solver == "exact" and p.exact_backend != "numpy":
+            from ecu.controllers import qp2d
+            if p.exact_backend == "c" or qp2d.compiled_available():
+                try:
+                    self._exact_qp = qp2d.FilterQp(self.n_rows - 2)
+                except qp2d.CompiledQpError as exc:
+                    raise ValueError(f"HocbfParams.exact_backend = 'c': {exc}") from exc
+        self.exact_backend = "c" if self._exact_qp is not None else "numpy"
 
     # --- QP structure -----------------------------------------------------------------------
     def _setup_qp(self) -> None:
@@ -465,8 +479,18 @@ class HocbfSafetyFilter:
                       debug: dict) -> tuple[MotionCommand, dict]:
         """The same QP solved exactly (``ecu.controllers.qp2d``): the input bounds become four
         more rows of the polygon; an empty polygon is the fallback (status -4)."""
-        from ecu.controllers.qp2d import project_onto_polygon
         p = self.params
+        if self._exact_qp is not None:  # the same steps, compiled (qp2d.c qp2d_filter_solve)
+            t0 = time.perf_counter()
+            res, out = self._exact_qp.solve(rows.G, rows.b, scale, lo, hi, u_nom, _ROW_NORM_EPS, p.feasibility_tol)
+            debug["solve_time_us"] = (time.perf_counter() - t0) * 1e6
+            debug["qp_candidates"] = float(res if res >= 0 else -res - 1)
+            if res < 0 or not out[3] >= -p.feasibility_tol:
+                return self._fallback(nominal, debug, _STATUS_EXACT_INFEASIBLE)
+            debug["qp_status"] = 1.0
+            debug["n_active"] = out[2]
+            return self._command(np.array((out[0], out[1])), None, w_nom, v, nominal, debug)
+        from ecu.controllers.qp2d import project_onto_polygon
         Gz = rows.G / scale
         norm = np.hypot(Gz[:, 0], Gz[:, 1])
         use = norm > _ROW_NORM_EPS
@@ -487,12 +511,13 @@ class HocbfSafetyFilter:
             return self._fallback(nominal, debug, _STATUS_EXACT_INFEASIBLE)
         return self._command(x, slack, w_nom, v, nominal, debug)
 
-    def _command(self, x: np.ndarray, slack: np.ndarray, w_nom: float, v: float, nominal: MotionCommand,
+    def _command(self, x: np.ndarray, slack: np.ndarray | None, w_nom: float, v: float, nominal: MotionCommand,
                  debug: dict) -> tuple[MotionCommand, dict]:
         """The solved u = [a, w] as a command: w back to a steering angle (the nominal angle kept
         when w was not changed), clamped; ``slack`` (rows' margins) counts the binding rows."""
         p = self.params
-        debug["n_active"] = float(np.count_nonzero(slack <= 10.0 * p.feasibility_tol))
+        if slack is not None:  # else the caller has counted them
+            debug["n_active"] = float(np.count_nonzero(slack <= 10.0 * p.feasibility_tol))
         a_cmd, w_cmd = float(x[0]), float(x[1])
         if abs(w_cmd - w_nom) <= 1e-6 * (1.0 + abs(w_nom)):
             steer = nominal.steer_rad

@@ -33,7 +33,6 @@ import functools
 import hashlib
 import logging
 import os
-import subprocess
 import tempfile
 from pathlib import Path
 
@@ -41,7 +40,7 @@ import numpy as np
 
 from plant import vehicle_model as vm
 # the FMU's compiler and flags, so that this library computes bit for bit what the FMU computes
-from plant.fmu_build import _CC, _CFLAGS, _compiler_version, FmuBuildError
+from plant.fmu_build import _CFLAGS, FmuBuildError, _compiler_version, compile_shared_library
 from plant.vehicle_params import VehicleParams
 
 log = logging.getLogger(__name__)
@@ -130,14 +129,10 @@ def _build(target: Path) -> None:
         cg.generate(str(work) + os.sep)
         (work / "vb_wrapper.c").write_text(_WRAPPER_C)
         defines = [f"-DNX_={NX}", f"-DNU_={NU}", f"-DNY_={NY}"]
-        cmd = [_CC, *_CFLAGS, *defines, "-I.", "vb_wrapper.c", f"{_GEN}.c", "-o", _LIB, "-lm"]
         try:
-            res = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env={**os.environ, "LC_ALL": "C"})
-        except OSError as exc:
-            raise VehicleModelError(f"cannot run {_CC}: {exc}") from exc
-        if res.returncode != 0:
-            raise VehicleModelError(f"compiling the vehicle batch library failed ({' '.join(cmd)}):\n{res.stderr}")
-        os.replace(work / _LIB, target)
+            compile_shared_library(target, work, ["vb_wrapper.c", f"{_GEN}.c"], defines)
+        except FmuBuildError as exc:
+            raise VehicleModelError(f"the vehicle batch library: {exc}") from exc
 
 
 @functools.lru_cache(maxsize=None)

@@ -216,7 +216,8 @@ def test_print_solve_times(capsys):
             if dbg["solve_time_us"] > 0:
                 (fallback_us if dbg["fallback"] else solved_us).append(dbg["solve_time_us"])
         assert len(solved_us) > 400  # the instances do exercise the QP
-        line = (f"HOCBF-QP {n:2d} objects ({filt.n_rows} rows): OSQP update+solve median "
+        solver = filt.params.solver + (f" ({filt.exact_backend})" if filt.params.solver == "exact" else "")
+        line = (f"HOCBF-QP {n:2d} objects ({filt.n_rows} rows): {solver} solve median "
                 f"{np.median(solved_us):.0f} us, p99 {np.percentile(solved_us, 99):.0f} us "
                 f"({len(solved_us)} solved); whole update median {np.median(total_us):.0f} us, "
                 f"p99 {np.percentile(total_us, 99):.0f} us")

@@ -347,9 +347,11 @@ def test_the_exact_solver_and_osqp_give_the_same_command():
     assert solved > 50
 
 
-def test_the_exact_projection_is_the_nearest_feasible_point():
-    """qp2d against a brute force on a fine grid, on random polygons (some empty)."""
-    from ecu.controllers.qp2d import project_onto_polygon
+@pytest.mark.parametrize("form", ["numpy", "c"])
+def test_the_exact_projection_is_the_nearest_feasible_point(form):
+    """qp2d (numpy and compiled) against a brute force on a fine grid, on random polygons (some empty)."""
+    from ecu.controllers import qp2d
+    project_onto_polygon = qp2d.project_onto_polygon if form == "numpy" else qp2d.project_onto_polygon_compiled
     rng = np.random.default_rng(5)
     grid = np.stack(np.meshgrid(np.linspace(-6, 6, 601), np.linspace(-6, 6, 601)), -1).reshape(-1, 2)
     empty = 0
@@ -371,3 +373,39 @@ def test_the_exact_projection_is_the_nearest_feasible_point():
     # parallel rows far apart: an empty polygon is None
     z, _ = project_onto_polygon(np.zeros(2), np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([1.0, 0.0]))
     assert z is None
+
+
+def test_the_compiled_and_numpy_exact_solvers_agree():
+    """The filter with qp2d.c and with the numpy projection: the same commands (to rounding), the
+    same fallbacks and the same binding-row counts, over random crossings with 1-12 objects; and
+    the two projections agree on random polygons with many rows."""
+    from ecu.controllers import qp2d
+    rng = np.random.default_rng(23)
+    c_filt = HocbfSafetyFilter({"exact_backend": "c", "max_objects": 12})
+    np_filt = HocbfSafetyFilter({"exact_backend": "numpy", "max_objects": 12})
+    assert (c_filt.exact_backend, np_filt.exact_backend) == ("c", "numpy")
+    solved = fallbacks = 0
+    for k in range(400):
+        ego = EgoState(0.01 * k, 0.0, 0.0, rng.uniform(-0.1, 0.1), rng.uniform(0.0, 15.0), rng.uniform(-0.1, 0.1))
+        objs = [_obj(rng.uniform(3.0, 40.0), rng.uniform(-6.0, 6.0), rng.uniform(-5, 5), rng.uniform(-5, 5), oid=i)
+                for i in range(int(rng.integers(1, 13)))]
+        nominal = MotionCommand(rng.uniform(-1.0, 2.0), rng.uniform(-0.2, 0.2))
+        a, da = c_filt.update(ego, nominal, objs)
+        b, db = np_filt.update(ego, nominal, objs)
+        assert da["qp_status"] == db["qp_status"] and da["fallback"] == db["fallback"]
+        assert a.accel_mps2 == pytest.approx(b.accel_mps2, abs=1e-9)
+        assert a.steer_rad == pytest.approx(b.steer_rad, abs=1e-9)
+        assert da["n_active"] == db["n_active"]
+        solved += da["qp_status"] == 1.0
+        fallbacks += da["fallback"] == 1.0
+    assert solved > 100 and fallbacks > 0
+    for _ in range(300):
+        m = int(rng.integers(1, 60))
+        ang = rng.uniform(0, 2 * np.pi, m)
+        A = np.stack((np.cos(ang), np.sin(ang)), 1)
+        c = rng.uniform(-3.0, 0.5, m)
+        z0 = rng.uniform(-3, 3, 2)
+        (zn, _), (zc, _) = qp2d.project_onto_polygon(z0, A, c), qp2d.project_onto_polygon_compiled(z0, A, c)
+        assert (zn is None) == (zc is None)
+        if zn is not None:
+            assert np.linalg.norm(zn - z0) == pytest.approx(np.linalg.norm(zc - z0), abs=1e-9)
