@@ -269,16 +269,8 @@ def _generate_c(work: Path) -> None:
 
 
 def _compile(work: Path, sources: list[str], library: Path) -> None:
-    cmd = [_CC, *_CFLAGS, f"-ffile-prefix-map={work}=.", "-I.", f"-I{fmi_header_dir()}",
-           *sources, "-o", str(library.relative_to(work)), "-lm"]
-    try:
-        res = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env={**os.environ, "LC_ALL": "C"})
-    except OSError as exc:
-        raise FmuBuildError(f"cannot run {_CC}: {exc}") from exc
-    if res.returncode != 0:
-        raise FmuBuildError(f"compiling the FMU failed ({' '.join(cmd)}):\n{res.stderr}")
-    if res.stderr.strip():
-        log.warning("compiler warnings while building %s:\n%s", FMU_FILENAME, res.stderr)
+    compile_shared_library(work, sources, str(library.relative_to(work)), "the FMU",
+                           (f"-ffile-prefix-map={work}=.", f"-I{fmi_header_dir()}"))
 
 
 def _write_zip(out: Path, files: list[tuple[str, Path]]) -> None:
@@ -338,18 +330,20 @@ def build_once(target: Path, build: Callable[[Path], None]) -> Path:
     return target
 
 
-def compile_shared_library(target: Path, work: Path, sources: Sequence[str], extra_flags: Sequence[str] = ()) -> None:
-    """Compile C ``sources`` (names in ``work``) into the shared library ``target`` with the
-    build's compiler and flags (written in ``work`` first, then moved into place)."""
-    out = target.name
-    cmd = [_CC, *_CFLAGS, *extra_flags, "-I.", *sources, "-o", out, "-lm"]
+def compile_shared_library(work: Path, sources: Sequence[str], output: str, label: str,
+                           extra_flags: Sequence[str] = ()) -> Path:
+    """Compile C ``sources`` (in ``work``) into the shared library ``work / output`` with the
+    build's compiler and flags; returns its path. Compiler warnings are logged."""
+    cmd = [_CC, *_CFLAGS, *extra_flags, "-I.", *sources, "-o", output, "-lm"]
     try:
         res = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env={**os.environ, "LC_ALL": "C"})
     except OSError as exc:
         raise FmuBuildError(f"cannot run {_CC}: {exc}") from exc
     if res.returncode != 0:
-        raise FmuBuildError(f"compiling {out} failed ({' '.join(cmd)}):\n{res.stderr}")
-    os.replace(work / out, target)
+        raise FmuBuildError(f"compiling {label} failed ({' '.join(cmd)}):\n{res.stderr}")
+    if res.stderr.strip():
+        log.warning("compiler warnings while building %s:\n%s", label, res.stderr)
+    return work / output
 
 
 def ensure_fmu(cache_dir: Path | None = None) -> Path:

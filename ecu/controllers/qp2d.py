@@ -114,7 +114,8 @@ def _library() -> ctypes.CDLL:
         def build(target: Path) -> None:
             with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
                 (Path(tmp) / _SOURCE.name).write_text(_SOURCE.read_text())
-                compile_shared_library(target, Path(tmp), [_SOURCE.name])
+                lib = compile_shared_library(Path(tmp), [_SOURCE.name], _LIB, "the exact QP solver")
+                os.replace(lib, target)
 
         path = build_once(cache_root() / h.hexdigest() / _LIB, build)
         lib = ctypes.CDLL(str(path))

@@ -130,9 +130,11 @@ def _build(target: Path) -> None:
         (work / "vb_wrapper.c").write_text(_WRAPPER_C)
         defines = [f"-DNX_={NX}", f"-DNU_={NU}", f"-DNY_={NY}"]
         try:
-            compile_shared_library(target, work, ["vb_wrapper.c", f"{_GEN}.c"], defines)
+            lib = compile_shared_library(work, ["vb_wrapper.c", f"{_GEN}.c"], _LIB, "the vehicle batch library",
+                                         defines)
         except FmuBuildError as exc:
-            raise VehicleModelError(f"the vehicle batch library: {exc}") from exc
+            raise VehicleModelError(str(exc)) from exc
+        os.replace(lib, target)
 
 
 @functools.lru_cache(maxsize=None)
