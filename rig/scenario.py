@@ -121,6 +121,8 @@ class PassCriteria:
     min_distance_m: float = 2.0
     ego_must_finish: bool = True
     max_lateral_error_m: float | None = None  # e.g. stay within the lane
+    # the ego must not be on a crosswalk (footprints overlap) while a pedestrian's centre is on it
+    yield_at_crosswalks: bool = False
 
 
 @dataclass(frozen=True)
@@ -401,11 +403,12 @@ class _Loader:
                                      "end.diverged_lateral_error_m"))
 
     def pass_criteria(self, p: dict) -> PassCriteria:
-        self.check_keys(p, "pass", {"min_distance_m", "ego_must_finish", "max_lateral_error_m"})
+        self.check_keys(p, "pass", {"min_distance_m", "ego_must_finish", "max_lateral_error_m", "yield_at_crosswalks"})
         lat = self.get(p, "pass", "max_lateral_error_m", float, None)
         return PassCriteria(self.get(p, "pass", "min_distance_m", float, 2.0),
                             self.get(p, "pass", "ego_must_finish", bool, True),
-                            None if lat is None else self.positive(lat, "pass.max_lateral_error_m"))
+                            None if lat is None else self.positive(lat, "pass.max_lateral_error_m"),
+                            self.get(p, "pass", "yield_at_crosswalks", bool, False))
 
     def ecu(self, e: dict) -> EcuSpec:
         self.check_keys(e, "ecu", {"decision", "lateral", "longitudinal", "safety", "params"})

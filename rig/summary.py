@@ -126,6 +126,10 @@ def build_summary(sup, wall_total_s: float) -> dict:
     elif pc.max_lateral_error_m is not None and (lateral.get("max_abs_error_m") or 0.0) > pc.max_lateral_error_m:
         verdict, reason = "fail", (f"maximum lateral error {lateral['max_abs_error_m']:.2f} m > "
                                    f"{pc.max_lateral_error_m} m")
+    elif pc.yield_at_crosswalks and any(c.get("entered_while_occupied") for c in world.get("crosswalks", [])):
+        c = next(c for c in world["crosswalks"] if c.get("entered_while_occupied"))
+        verdict, reason = "fail", (f"the ego entered crosswalk {c['index']} at t={c['entered_occupied_t_s']} s "
+                                   "while a pedestrian was on it")
     elif pc.ego_must_finish and not finished:
         verdict, reason = "fail", "the ego did not finish the route in time"
     else:
@@ -134,6 +138,8 @@ def build_summary(sup, wall_total_s: float) -> dict:
             met.append(f"minimum distance >= {pc.min_distance_m} m")
         if pc.max_lateral_error_m is not None:
             met.append(f"lateral error <= {pc.max_lateral_error_m} m")
+        if pc.yield_at_crosswalks:
+            met.append("never on an occupied crosswalk")
         if pc.ego_must_finish:
             met.append("route finished")
         verdict, reason = "pass", ", ".join(met)
@@ -150,6 +156,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "error_detected_monotonic_ns": sup.error_detected_ns,
         "collision": collision, "min_distance_m": min_d, "ego_finished": finished,
         "vru": world.get("vru", {}),
+        "crosswalks": world.get("crosswalks", []),
         "lateral": lateral,
         "sim_time_s": round(sim_s, 3), "run_wall_time_s": round(sup.wall_s, 3),
         "total_wall_time_s": round(wall_total_s, 3),
@@ -204,6 +211,11 @@ def format_summary(s: dict) -> str:
                      f"min TTC {num(m.get('min_ttc_s'), 's')}, time-to-zone gap {num(m.get('min_time_to_zone_gap_s'), 's')}")
     if len(vrus) > MAX_VRU_LINES:
         lines.append(f"   ... and {len(vrus) - MAX_VRU_LINES} more VRUs, further away (all in summary.json)")
+    for c in s.get("crosswalks") or []:
+        lines.append(f"   crosswalk {c['index']}: occupied for {c['occupied_s']:.1f} s; ego "
+                     + ("stopped short of it while occupied" if c["stopped_before"] else "never stopped short of it")
+                     + (f"; ON IT WHILE OCCUPIED at t={c['entered_occupied_t_s']} s" if c["entered_while_occupied"]
+                        else "; never on it while occupied"))
     lat = s.get("lateral") or {}
     if lat.get("max_abs_error_m") is not None and lat.get("rms_error_m") is not None:
         lines.append(f" lateral error from the route: max {lat['max_abs_error_m']:.3f} m, RMS {lat['rms_error_m']:.3f} m"

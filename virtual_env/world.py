@@ -5,6 +5,12 @@ moves the actors, checks the ego's footprint against every actor's, updates the 
 (minimum distance, time to collision, time-to-zone) and, at the sensor's rate, returns the
 detections for the object list. The world ends the scenario on a collision (when the scenario
 says so) or when the ego has travelled the scenario's route distance.
+
+Crosswalks (the map's): on every frame a crosswalk is *occupied* when a pedestrian's centre is on
+its strip, and the ego is *on* it when their footprints overlap. The world records, per crosswalk,
+how long it was occupied, whether the ego came to a stop (speed <= 0.1 m/s) short of it while it
+was occupied, and when the ego was first on it while it was occupied (event
+``entered_occupied_crosswalk``; the pass criterion ``yield_at_crosswalks`` fails the run on it).
 """
 from __future__ import annotations
 
@@ -20,6 +26,30 @@ from virtual_env.metrics import DiscZone, RunMetrics
 from virtual_env.sensor import Detection, VirtualSensor
 
 VRU_KINDS = ("pedestrian", "bicyclist")
+STOPPED_SPEED_MPS = 0.1  # the ego "stopped" (speed_pi's standstill)
+
+
+@dataclass
+class CrosswalkWatch:
+    """One crosswalk's strip as a footprint and what happened at it (module docstring)."""
+
+    index: int
+    strip: Footprint
+    occupied_s: float = 0.0
+    stopped_before: bool = False
+    entered_occupied_t_s: float | None = None
+
+    def holds(self, x_m: float, y_m: float) -> bool:
+        """Whether the point is on the strip."""
+        f = self.strip
+        dx, dy = x_m - f.x_m, y_m - f.y_m
+        c, s = math.cos(f.yaw_rad), math.sin(f.yaw_rad)
+        return abs(c * dx + s * dy) <= 0.5 * f.length_m and abs(-s * dx + c * dy) <= 0.5 * f.width_m
+
+    def summary(self) -> dict:
+        return {"index": self.index, "occupied_s": round(self.occupied_s, 3), "stopped_before": self.stopped_before,
+                "entered_while_occupied": self.entered_occupied_t_s is not None,
+                "entered_occupied_t_s": self.entered_occupied_t_s}
 
 
 @dataclass(frozen=True)
@@ -62,6 +92,12 @@ class World:
         self.collision_t_s: float | None = None
         self.finished = False
         self.done = False
+        self.crosswalks = []
+        for i, cw in enumerate(scenario.map.crosswalks):
+            (ax, ay), (bx, by) = cw.start_m, cw.end_m
+            self.crosswalks.append(CrosswalkWatch(i, Footprint(0.5 * (ax + bx), 0.5 * (ay + by),
+                                                                math.atan2(by - ay, bx - ax),
+                                                                math.hypot(bx - ax, by - ay), cw.width_m)))
 
     def ego_footprint(self) -> Footprint:
         e = self.ego
@@ -96,6 +132,8 @@ class World:
                 elif self.collision_with is None and footprints_intersect(ego_fp, fp):
                     self._collide(a.spec.actor_id, t_s, out)
             self.metrics.update(t_s, ego_fp, ego_v, vrus)
+            if self.crosswalks:
+                self._watch_crosswalks(t_s, ego_fp, frames_elapsed, out)
             if self.collision_with is None:
                 for vid, m in self.metrics.vrus.items():
                     if m.collision:
@@ -122,6 +160,25 @@ class World:
         out.done = self.done
         return out
 
+    def _watch_crosswalks(self, t_s: float, ego_fp: Footprint, frames: int, out: WorldStep) -> None:
+        peds = [a.pose()[:2] for a in self.actors if a.spec.kind == "pedestrian" and a.active]
+        for cw in self.crosswalks:
+            if not any(cw.holds(x, y) for x, y in peds):
+                continue
+            cw.occupied_s += frames * self.dt_s
+            if footprints_intersect(ego_fp, cw.strip):
+                if cw.entered_occupied_t_s is None:
+                    cw.entered_occupied_t_s = t_s
+                    out.events.append(("entered_occupied_crosswalk", {"crosswalk": cw.index, "t_s": t_s}))
+            elif self.ego.speed_mps <= STOPPED_SPEED_MPS and not cw.stopped_before \
+                    and self._before(cw.strip):
+                cw.stopped_before = True
+
+    def _before(self, strip: Footprint) -> bool:
+        """Whether the strip's centre lies ahead of the ego (along its heading)."""
+        e = self.ego
+        return (strip.x_m - e.x_m) * math.cos(e.yaw_rad) + (strip.y_m - e.y_m) * math.sin(e.yaw_rad) > 0.0
+
     def _collide(self, actor_id: int, t_s: float, out: WorldStep) -> None:
         self.collision_with, self.collision_t_s = actor_id, t_s
         out.events.append(("collision", {"actor_id": actor_id, "t_s": t_s}))
@@ -144,6 +201,7 @@ class World:
         return {"collision": self.collision_with is not None, "collision_with": self.collision_with,
                 "collision_t_s": self.collision_t_s, "min_distance_m": m["min_distance_m"],
                 "finished": self.finished, "ego_progress_m": self.progress_m,
+                "crosswalks": [cw.summary() for cw in self.crosswalks],
                 "lateral": {"max_abs_error_m": self.max_abs_lateral_error_m,
                             "rms_error_m": math.sqrt(self._lat_sq_sum / self._lat_n) if self._lat_n else None,
                             "diverged": self.diverged},

@@ -37,6 +37,7 @@ def test_fars145_has_a_bicyclist_crossing_the_route():
     ("route = [[1.75, -150.0], [1.75, 150.0]]", "route = [[1.75, -150.0]]", "ego.route", "at least 2 points"),
     ("route = [[1.75, -150.0], [1.75, 150.0]]", "route = [[1.75, -150.0], [1.75]]", "ego.route[1]", "point [x_m, y_m]"),
     ("[end]\nduration_s = 25.0", "[end]\nduration_s = -1.0", "end.duration_s", "must be > 0"),
+    ("ego_must_finish = true", "ego_must_finish = true\nyield_at_crosswalks = 1", "pass.yield_at_crosswalks", "expected true or false"),
 ])
 def test_errors_name_file_key_and_expectation(tmp_path, old, new, key, words):
     assert old in FARS145
