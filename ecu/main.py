@@ -18,6 +18,7 @@ import sys
 
 from ecu.actuation import accel_to_torques
 from ecu.controllers import make_controller
+from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, EgoState, MotionCommand, Route, TrackedObject, offset_route
 from rig.process_loop import RigProcess, process_main
 from rig.watchdog import InputWatchdog
@@ -59,6 +60,9 @@ class EcuProcess(RigProcess):
         safety_name = sc.ecu.safety if cfg.safety else "none"
         # --no-safety: the pass-through filter, which takes none of the scenario's safety parameters
         self.safety = make_controller("safety", safety_name, p.get("safety") if cfg.safety else None)
+        # the safety layer's crosswalk rule: an occupied crosswalk ahead is an obstacle to the filter
+        self.crosswalk_guard = CrosswalkGuard.from_map(sc.map.crosswalks, sc.ego.length_m) \
+            if cfg.safety and safety_name != "none" and sc.map.crosswalks else None
         log.info("controllers: decision=%s lateral=%s longitudinal=%s safety=%s", sc.ecu.decision, sc.ecu.lateral,
                  sc.ecu.longitudinal, safety_name)
         self.current = Decision(self.route.speed_mps)
@@ -122,6 +126,8 @@ class EcuProcess(RigProcess):
         steer_nom, dbg_lat = self.lateral.update(ego, route)
         accel_nom, dbg_lon = self.longitudinal.update(ego, 0.0 if d.stop else d.target_speed_mps, self.dt_s)
         nominal = MotionCommand(accel_nom, steer_nom)
+        if self.crosswalk_guard is not None:
+            objects = self.crosswalk_guard.augment(ego, objects)
         cmd, dbg_safe = self.safety.update(ego, nominal, objects)
         if not (math.isfinite(cmd.accel_mps2) and math.isfinite(cmd.steer_rad)):
             log.error("non-finite command %s at t=%.2f s; sending a safe brake instead", cmd, t_s)
@@ -170,6 +176,8 @@ class EcuProcess(RigProcess):
 
     def report(self) -> dict:
         links = {"can": self.can.stats(), "udp": self.udp.stats()}
+        if self.crosswalk_guard is not None:  # frames in which an occupied crosswalk was an obstacle
+            self.findings["crosswalk_guard_frames"] = self.crosswalk_guard.active_frames
         out = {"findings": self.findings, "watchdog": self.watchdog.summary()}
         if self.vve is not None:
             links["gnss"] = self.vve.link.stats()

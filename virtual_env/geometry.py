@@ -81,6 +81,19 @@ class Footprint:
         """Corners, shape (4, 2), counter-clockwise: front-left, rear-left, rear-right, front-right."""
         return np.array(_corners(self))
 
+    @classmethod
+    def strip(cls, start_m, end_m, width_m: float) -> "Footprint":
+        """The strip ``width_m`` wide along the segment ``start_m`` -> ``end_m`` (e.g. a crosswalk)."""
+        (ax, ay), (bx, by) = start_m, end_m
+        return cls(0.5 * (ax + bx), 0.5 * (ay + by), math.atan2(by - ay, bx - ax), math.hypot(bx - ax, by - ay),
+                   width_m)
+
+    def contains(self, x_m: float, y_m: float) -> bool:
+        """Whether the point is inside (or on the edge of) the rectangle."""
+        dx, dy = x_m - self.x_m, y_m - self.y_m
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        return abs(c * dx + s * dy) <= 0.5 * self.length_m + 1e-9 and abs(-s * dx + c * dy) <= 0.5 * self.width_m + 1e-9
+
     def translated(self, dx_m: float, dy_m: float) -> "Footprint":
         """The same footprint moved by ``(dx_m, dy_m)``."""
         return Footprint(self.x_m + dx_m, self.y_m + dy_m, self.yaw_rad, self.length_m, self.width_m)

@@ -39,13 +39,6 @@ class CrosswalkWatch:
     stopped_before: bool = False
     entered_occupied_t_s: float | None = None
 
-    def holds(self, x_m: float, y_m: float) -> bool:
-        """Whether the point is on the strip."""
-        f = self.strip
-        dx, dy = x_m - f.x_m, y_m - f.y_m
-        c, s = math.cos(f.yaw_rad), math.sin(f.yaw_rad)
-        return abs(c * dx + s * dy) <= 0.5 * f.length_m and abs(-s * dx + c * dy) <= 0.5 * f.width_m
-
     def summary(self) -> dict:
         return {"index": self.index, "occupied_s": round(self.occupied_s, 3), "stopped_before": self.stopped_before,
                 "entered_while_occupied": self.entered_occupied_t_s is not None,
@@ -94,10 +87,7 @@ class World:
         self.done = False
         self.crosswalks = []
         for i, cw in enumerate(scenario.map.crosswalks):
-            (ax, ay), (bx, by) = cw.start_m, cw.end_m
-            self.crosswalks.append(CrosswalkWatch(i, Footprint(0.5 * (ax + bx), 0.5 * (ay + by),
-                                                                math.atan2(by - ay, bx - ax),
-                                                                math.hypot(bx - ax, by - ay), cw.width_m)))
+            self.crosswalks.append(CrosswalkWatch(i, Footprint.strip(cw.start_m, cw.end_m, cw.width_m)))
 
     def ego_footprint(self) -> Footprint:
         e = self.ego
@@ -163,7 +153,7 @@ class World:
     def _watch_crosswalks(self, t_s: float, ego_fp: Footprint, frames: int, out: WorldStep) -> None:
         peds = [a.pose()[:2] for a in self.actors if a.spec.kind == "pedestrian" and a.active]
         for cw in self.crosswalks:
-            if not any(cw.holds(x, y) for x, y in peds):
+            if not any(cw.strip.contains(x, y) for x, y in peds):
                 continue
             cw.occupied_s += frames * self.dt_s
             if footprints_intersect(ego_fp, cw.strip):

@@ -31,6 +31,7 @@ REGISTRY: dict[str, dict[str, str]] = {
     "decision": {
         "none": "ecu.controllers.decision:FollowRouteDecision",
         "ddqn_lane_change": "ecu.controllers.ddqn_decision:DdqnLaneChangeDecision",
+        "ddqn_crosswalk": "ecu.controllers.ddqn_decision:DdqnCrosswalkDecision",
     },
     "lateral": {
         "pure_pursuit": "ecu.controllers.route_following:PurePursuitController",

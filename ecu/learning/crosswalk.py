@@ -25,7 +25,10 @@ near edge while the rear is not yet past the far edge.
 
 Decisions at 5 Hz over the ECU's low level at 100 Hz (``ecu.learning.low_level``; the safety
 slot is the scenario's ``[ecu] safety`` controller, hocbf_qp, with its ``[ecu.params.safety]``,
-margin 1.5 m; "none" with ``safety=False``). Actions ``Discrete(2)``: 0 go, ``Decision(route speed)``; 1 stop,
+margin 1.5 m; "none" with ``safety=False``), with the ECU's crosswalk rule under it
+(``ecu.crosswalk_guard``: while a pedestrian is on the crosswalk ahead, the crosswalk is one more,
+standing obstacle to the filter; ``crosswalk_guard=False`` leaves it out, and so does
+``safety=False``). Actions ``Discrete(2)``: 0 go, ``Decision(route speed)``; 1 stop,
 ``Decision(route speed, stop=True)``, which the low level carries out as a target speed of 0
 (speed_pi: from 15 m/s to a standstill in about 12 s and 50 m).
 
@@ -40,12 +43,20 @@ comfortable speed, c = ``progress_reward_per_m`` = 0.05 1/m; summed over the ste
   * crosswalk clear (no pedestrian on it) or already passed: c (ds - v_c dt), i.e. 0 at the
     comfortable speed and down to -c v_c = -0.15 per step standing still (a plain c ds would sum
     to c times the course length whatever the speed);
-  * crosswalk occupied and the ego before it: -c ds (every metre driven towards an occupied
-    crosswalk costs; standing still costs nothing);
+  * crosswalk occupied and the ego before it: -c_o ds, c_o = ``occupied_progress_penalty_per_m``
+    = 0.5 1/m (every metre driven towards an occupied crosswalk costs; standing still costs
+    nothing). With c_o = c (0.05) the agent learnt to creep towards the crosswalk at 0.2-5 m/s,
+    toggling go and stop, for 0.01-0.2 per step, and was still moving when the episode ended in
+    29 of 107 occupied evaluation episodes; at 0.5 creeping costs ten times more;
   * the ego enters the crosswalk while a pedestrian is on it: ``violation_reward`` (-100),
     terminated;  its footprint touches a pedestrian's: ``collision_reward`` (-100), terminated;
-  * its rear passes the crosswalk's far edge (+ ``pass_margin_m``): ``pass_reward`` (+50), terminated.
-So the right behaviour costs nothing per step and the wrong one up to 0.15.
+  * its rear passes the crosswalk's far edge (+ ``pass_margin_m``): ``pass_reward`` (+50), terminated;
+  * it first comes to a stop before the crosswalk while it is occupied: ``stop_reward`` (+50), once
+    per episode, not terminated (it must hold the stop: every metre it creeps on still costs c_o).
+    So each variant has its +50 for doing the right thing. Without it (and c_o = 0.5) the agent
+    still crept on at 0.3-3 m/s, never stopping, in 12 of 107 occupied evaluation episodes.
+So the right behaviour costs nothing per step once stopped (the stop itself, some 50 m from 15
+m/s, costs about 25), and the wrong one up to 0.15 per step when clear, 1.5 when occupied.
 ``time_limit_s`` (20 s, enough to stop from the start and hold) truncates: a busy episode ends there.
 
 Success: a busy episode succeeds when the ego stopped before the crosswalk and never entered it
@@ -74,12 +85,13 @@ import numpy as np
 from gymnasium import spaces
 
 from ecu.controllers import check_finite_fields, params_from_dict
+from ecu.controllers.ddqn_decision import GO, STOP  # the ECU slot's actions
+from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, Route
 from ecu.learning.low_level import EGO_LENGTH_M, Actors, LowLevel
-from ecu.learning.observation import kinematics_observation, road_frame
+from ecu.learning.observation import crosswalk_span_m, kinematics_observation, road_frame
 
 DECISION_TICKS = 20
-GO, STOP = 0, 1
 ACTION_NAMES = ("go", "stop")
 
 
@@ -97,7 +109,9 @@ class CrosswalkConfig:
     pass_min_distance_m: float = 2.0
     time_limit_s: float = 20.0
     progress_reward_per_m: float = 0.05
+    occupied_progress_penalty_per_m: float = 0.5
     pass_reward: float = 50.0
+    stop_reward: float = 50.0
     pass_margin_m: float = 0.0
     violation_reward: float = -100.0
     collision_reward: float = -100.0
@@ -105,12 +119,15 @@ class CrosswalkConfig:
     lateral_scale_m: float = 20.0
     speed_scale_mps: float = 20.0
     safety: bool = True
+    # the safety layer's crosswalk rule (ecu.crosswalk_guard), as the ECU applies it: with safety=True
+    crosswalk_guard: bool = True
     vehicle_backend: str = "auto"
 
     def __post_init__(self) -> None:
         check_finite_fields(self, positive=("pedestrian_speed_min_mps", "stopped_speed_mps", "time_limit_s",
                                             "observation_range_m", "lateral_scale_m", "speed_scale_mps"),
-                            non_negative=("busy_probability", "start_jitter_m", "clear_offset_m", "pass_margin_m"))
+                            non_negative=("busy_probability", "start_jitter_m", "clear_offset_m", "pass_margin_m",
+                                          "occupied_progress_penalty_per_m"))
         if self.busy_probability > 1.0:
             raise ValueError("CrosswalkConfig.busy_probability must be in [0, 1]")
         if self.pedestrian_speed_max_mps < self.pedestrian_speed_min_mps:
@@ -145,19 +162,16 @@ class CrosswalkBrakeEnv(gym.Env):
         self.cw_a, self.cw_len = (float(a[0]), float(a[1])), float(np.linalg.norm(b - a))
         self.cw_dir = (float((b - a)[0] / self.cw_len), float((b - a)[1] / self.cw_len))
         self.cw_half_width = 0.5 * cw.width_m
-        nrm = np.array([-self.cw_dir[1], self.cw_dir[0]])
-        corners = [a + nrm * self.cw_half_width, a - nrm * self.cw_half_width,
-                   b + nrm * self.cw_half_width, b - nrm * self.cw_half_width]
-        s_corners = [float((p[0] - self.origin[0]) * self.t[0] + (p[1] - self.origin[1]) * self.t[1])
-                     for p in corners]
-        self.s_near, self.s_far = min(s_corners), max(s_corners)
+        self.s_near, self.s_far = crosswalk_span_m(self.frame, cw.start_m, cw.end_m, cw.width_m)
         self.ped_paths = [(np.asarray(p.path_m[0], dtype=float), np.asarray(p.path_m[1], dtype=float)) for p in peds]
         self.ped_sizes = [(p.length_m, p.width_m) for p in peds]
         self.ped_ids = tuple(p.actor_id for p in peds)
         safety_params = dict(sc.ecu.params.get("safety", {})) if c.safety else None
         self.low = LowLevel(safety=c.safety, safety_params=safety_params,
                             safety_name=sc.ecu.safety if sc.ecu.safety != "none" else "hocbf_qp",
-                            vehicle_backend=c.vehicle_backend)
+                            vehicle_backend=c.vehicle_backend,
+                            crosswalk_guard=CrosswalkGuard.from_map(sc.map.crosswalks[:1], EGO_LENGTH_M)
+                            if c.crosswalk_guard else None)
         self.start = sc.ego.start
         self.start_speed = sc.ego.start_speed_mps
         self.action_space = spaces.Discrete(2)
@@ -228,7 +242,8 @@ class CrosswalkBrakeEnv(gym.Env):
                         float(math.hypot(p1[0] - p0[0], p1[1] - p0[1])), float(v), float(ph))
                        for p0, p1, v, ph in walks]
         self._ep = {"busy": busy, "steps": 0, "collision": False, "entered": False,
-                    "passed": False, "stopped_before": False, "occupied": False, "min_distance_m": math.inf,
+                    "passed": False, "stopped_before": False, "stop_rewarded": False, "occupied": False,
+                    "min_distance_m": math.inf,
                     "interventions": 0, "filter_calls": 0, "fallbacks": 0}
         self._place_pedestrians()
         self._update_flags()
@@ -303,7 +318,7 @@ class CrosswalkBrakeEnv(gym.Env):
             ep["filter_calls"] += r.filter_called
             ep["fallbacks"] += r.fallback
             ds = self._s_front() - s0
-            reward += -c.progress_reward_per_m * ds if penalised \
+            reward += -c.occupied_progress_penalty_per_m * ds if penalised \
                 else c.progress_reward_per_m * (ds - self.route.speed_mps * 0.01)
             _, dist = low.distances(actors, 5.0)
             if len(dist):
@@ -314,6 +329,9 @@ class CrosswalkBrakeEnv(gym.Env):
             if ep["collision"] or ep["entered"] or ep["passed"]:
                 break
         ep["steps"] += 1
+        if ep["stopped_before"] and not ep["stop_rewarded"] and ep["occupied_now"]:
+            ep["stop_rewarded"] = True
+            reward += c.stop_reward
         terminated = True
         if ep["collision"]:
             reward += c.collision_reward

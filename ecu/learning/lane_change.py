@@ -21,8 +21,15 @@ the goal. A group holds 1 .. n_lanes - 1 vehicles in distinct lanes, within
 Decisions at 5 Hz, low level at 100 Hz (``ecu.learning.low_level``: the plant's vehicle model,
 pure_pursuit, speed_pi and, with ``safety=True``, the hocbf_qp safety filter; 20 frames per step).
 
-Actions ``Discrete(3)``: 0 idle (keep the target lane), 1 left (target lane + 1), 2 right (target
-lane - 1). A change beyond the road's edge is ignored (counted as idle, no penalty).
+Actions ``Discrete(3)``: 0 idle (keep the target lane), 1 left, 2 right: the lane left (right) of
+the one the ego is in now, i.e. nearest to its lateral position (as highway-env does), so a second
+"left" while a change is under way does not add a second lane (:func:`next_target_lane`). A change
+beyond the road's edge, or to the lane already targeted, is ignored (counted as idle, no penalty),
+and so is one into a lane without a free gap beside the ego (``gap_check``, the ECU's rule
+:func:`~ecu.controllers.ddqn_decision.gap_is_free`: no car in that lane within 4.65 m + 2 m + 1 s
+of closing speed ahead or behind). Without it the agent's one collision in 200 evaluation
+episodes (and the next version's) was a cut-in just ahead of a slower car in the next lane, which
+the CBF-QP could only answer by braking in front of it.
 
 Observation ``Box(-1, 1, (5, 5), float32)`` (``ecu.learning.observation``): rows ego and the 4
 nearest vehicles within ``observation_range_m``, columns [presence, x, y, vx, vy] in the road
@@ -66,13 +73,12 @@ import numpy as np
 from gymnasium import spaces
 
 from ecu.controllers import check_finite_fields, params_from_dict
+from ecu.controllers.ddqn_decision import ACTION_NAMES, IDLE, LEFT, RIGHT, gap_is_free, next_target_lane  # noqa: F401
 from ecu.interfaces import Decision, Route
 from ecu.learning.low_level import Actors, LowLevel
 from ecu.learning.observation import kinematics_observation, road_frame
 
 DECISION_TICKS = 20  # 5 Hz decisions over the 100 Hz low level
-IDLE, LEFT, RIGHT = 0, 1, 2
-ACTION_NAMES = ("idle", "left", "right")
 VEHICLE_LENGTH_M, VEHICLE_WIDTH_M = 4.5, 1.8
 
 LANE_CHANGE_SAFETY_PARAMS: dict[str, Any] = {
@@ -88,6 +94,8 @@ class LaneChangeConfig:
     lane_width_m: float = 4.0
     ego_speed_mps: float = 20.0
     goal_distance_m: float = 600.0
+    # 600 m at 20 m/s take 30 s. (38 s, more than any car's speed on average, so that following a
+    # car fails, left the trained three-lane agent at 66 % success: truncated behind cars.)
     time_limit_s: float = 45.0
     obstacle_speed_min_mps: float = 12.0
     obstacle_speed_max_mps: float = 15.0
@@ -104,6 +112,9 @@ class LaneChangeConfig:
     observation_range_m: float = 100.0
     speed_scale_mps: float = 30.0
     safety: bool = True
+    # a change is only made into a free gap (ddqn_decision.gap_is_free), as the ECU's decision slot
+    # does; part of the decision layer, so it stays on with safety=False
+    gap_check: bool = True
     safety_controller: str = "hocbf_qp"
     safety_params: Mapping[str, Any] | None = field(default=None, hash=False)
     vehicle_backend: str = "auto"
@@ -223,8 +234,14 @@ class LaneChangeEnv(gym.Env):
         c, ep, low, actors = self.config, self._ep, self.low, self.actors
         action = int(action)
         reward = 0.0
-        new_lane = ep["target_lane"] + (1 if action == LEFT else -1 if action == RIGHT else 0)
-        if 0 <= new_lane < c.n_lanes and new_lane != ep["target_lane"]:
+        y0 = low.vehicle.y[0]
+
+        def free(lane: int) -> bool:
+            return gap_is_free(float(y0[0]), self.low.velocity_xy()[0], lane * c.lane_width_m, c.lane_width_m,
+                               actors.x_m, actors.y_m, actors.vx_mps)
+        new_lane = next_target_lane(ep["target_lane"], float(y0[1]), action, c.n_lanes, c.lane_width_m,
+                                    free if c.gap_check else None)
+        if new_lane != ep["target_lane"]:
             ep["target_lane"] = new_lane
             ep["lane_changes"] += 1
             reward += c.lane_change_reward

@@ -51,6 +51,7 @@ import numpy as np
 from ecu.actuation import ActuationParams, accel_to_torques, yaw_rate_from_steer
 from ecu.controllers import make_controller
 from ecu.controllers.hocbf_filter import HocbfSafetyFilter, circle_cover
+from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, EgoState, MotionCommand, Route, TrackedObject, offset_route
 from ecu.learning.vehicle_batch import DT_S, VehicleBatch, Y
 from plant.vehicle_params import VehicleParams
@@ -171,11 +172,14 @@ class LowLevel:
                  lateral: str = "pure_pursuit", lateral_params: Mapping[str, Any] | None = None,
                  longitudinal: str = "speed_pi", longitudinal_params: Mapping[str, Any] | None = None,
                  safety_name: str = "hocbf_qp", vehicle_params: VehicleParams | None = None,
-                 vehicle_backend: str = "auto", skip_pass_through: bool = True) -> None:
+                 vehicle_backend: str = "auto", skip_pass_through: bool = True,
+                 crosswalk_guard: CrosswalkGuard | None = None) -> None:
         self.vehicle = VehicleBatch(1, vehicle_params, backend=vehicle_backend)
         self.lateral = make_controller("lateral", lateral, lateral_params)
         self.longitudinal = make_controller("longitudinal", longitudinal, longitudinal_params)
         self.safety_enabled = bool(safety)
+        # the ECU's crosswalk rule (ecu.crosswalk_guard), part of the safety layer as in the ECU
+        self.crosswalk_guard = crosswalk_guard if safety and safety_name != "none" else None
         self.safety = make_controller("safety", safety_name, safety_params) if safety \
             else make_controller("safety", "none")
         self._skip_ok = skip_pass_through and isinstance(self.safety, HocbfSafetyFilter) \
@@ -270,10 +274,14 @@ class LowLevel:
         st = self.stats
         intervened = fallback = called = False
         cmd = nominal
-        if self.safety_enabled and self.filter_needed(ego, nominal, actors):
+        guard = []
+        if self.crosswalk_guard is not None and self.safety_enabled:
+            peds = [(float(x), float(y)) for x, y, k in zip(actors.x_m, actors.y_m, actors.kind) if k == "pedestrian"]
+            guard = self.crosswalk_guard.objects(ego, peds)
+        if self.safety_enabled and (guard or self.filter_needed(ego, nominal, actors)):
             called = True
             st.filter_calls += 1
-            cmd, dbg = self.safety.update(ego, nominal, actors.tracked(self.t_s))
+            cmd, dbg = self.safety.update(ego, nominal, actors.tracked(self.t_s) + guard)
             intervened, fallback = bool(dbg.get("intervened", 0.0)), bool(dbg.get("fallback", 0.0))
         if not (math.isfinite(cmd.accel_mps2) and math.isfinite(cmd.steer_rad)):
             st.nonfinite_commands += 1

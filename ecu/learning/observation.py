@@ -61,4 +61,18 @@ def kinematics_observation(ego_xy: tuple[float, float], ego_v_xy: tuple[float, f
     return obs
 
 
-__all__ = ["FEATURES", "road_frame", "kinematics_observation"]
+def crosswalk_span_m(frame, start_m: tuple[float, float], end_m: tuple[float, float],
+                     width_m: float) -> tuple[float, float]:
+    """(near, far): where a crosswalk strip (centre line ``start_m`` -> ``end_m``, ``width_m``
+    wide) begins and ends along the road frame's x (its four corners projected)."""
+    (ox, oy), c, s = frame
+    ax, ay = start_m
+    bx, by = end_m
+    length = math.hypot(bx - ax, by - ay)
+    nx, ny = -(by - ay) / length * 0.5 * width_m, (bx - ax) / length * 0.5 * width_m
+    along = [c * (px - ox) + s * (py - oy)
+             for px, py in ((ax + nx, ay + ny), (ax - nx, ay - ny), (bx + nx, by + ny), (bx - nx, by - ny))]
+    return min(along), max(along)
+
+
+__all__ = ["FEATURES", "road_frame", "kinematics_observation", "crosswalk_span_m"]

@@ -17,7 +17,7 @@ PROTOCOLS = {"decision": interfaces.DecisionMaker, "lateral": interfaces.Lateral
 
 def test_slots_and_names():
     assert SLOTS == ("decision", "lateral", "longitudinal", "safety")
-    assert known_controllers("decision") == ["ddqn_lane_change", "none"]
+    assert known_controllers("decision") == ["ddqn_crosswalk", "ddqn_lane_change", "none"]
     assert known_controllers("lateral") == ["cdob_pid", "pid", "pure_pursuit"]
     assert known_controllers("longitudinal") == ["speed_pi"]
     assert known_controllers("safety") == ["hocbf_qp", "hoclf_hocbf_qp", "none"]
@@ -25,7 +25,9 @@ def test_slots_and_names():
 
 @pytest.mark.parametrize("slot,name", [(s, n) for s in REGISTRY for n in REGISTRY[s]])
 def test_every_registered_controller_builds_and_matches_its_slot_protocol(slot, name):
-    ctrl = make_controller(slot, name, None)
+    # the crosswalk agent needs to know where its crosswalk is (no default makes sense)
+    needed = {"ddqn_crosswalk": {"crosswalk_start_m": [-5.0, 20.0], "crosswalk_end_m": [5.0, 20.0]}}
+    ctrl = make_controller(slot, name, needed.get(name))
     proto = PROTOCOLS[slot]
     for method in ("reset", "update"):
         want = list(inspect.signature(getattr(proto, method)).parameters)
@@ -49,10 +51,10 @@ def test_every_registered_controller_builds_and_matches_its_slot_protocol(slot, 
     assert isinstance(dbg, dict) and dbg
     assert all(isinstance(k, str) and type(v) is float for k, v in dbg.items())
     # params: an empty mapping is the defaults, an unknown key is refused by name
-    assert make_controller(slot, name, {}).params == ctrl.params
+    assert make_controller(slot, name, needed.get(name, {})).params == ctrl.params
     if dataclasses.fields(ctrl.params):
         with pytest.raises(ValueError, match="no_such_key"):
-            make_controller(slot, name, {"no_such_key": 1.0})
+            make_controller(slot, name, {**needed.get(name, {}), "no_such_key": 1.0})
 
 
 def test_params_dict_reaches_the_controller():

@@ -46,8 +46,9 @@ def test_busy_and_braking_stops_before_the_crosswalk():
     assert last["success"] and last["crosswalk_occupied"] and last["stopped_before_crosswalk"]
     assert last["pedestrians_on_crosswalk"] and not last["entered_while_occupied"] and not last["collision"]
     assert last["distance_to_crosswalk_m"] > 0.0 and last["speed_mps"] == pytest.approx(0.0, abs=0.1)
-    # each metre driven towards the occupied crosswalk cost 0.05: about 50 m of braking
-    assert total == pytest.approx(-0.05 * 50.0, abs=0.3)
+    # each metre driven towards the occupied crosswalk cost 0.5 (about 50 m of braking); the stop
+    # earns 50, once, though the ego stands for several more seconds
+    assert total == pytest.approx(50.0 - 0.5 * 50.0, abs=3.0)
 
 
 def test_busy_and_driving_on_enters_the_occupied_crosswalk():

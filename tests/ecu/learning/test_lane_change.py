@@ -92,7 +92,7 @@ def test_the_cbf_layer_prevents_the_collision_that_happens_without_it(situation,
     cars = {"rear_end": _cars([40.0], [0], [12.0]), "cut_into_car_alongside": _cars([2.0], [1], [19.0])}
     outcome = {}
     for safety in (False, True):
-        env = _env(n_lanes=2, safety=safety)
+        env = _env(n_lanes=2, safety=safety, gap_check=False)  # the CBF layer alone (the gap check would refuse)
         env.set_situation(0, cars[situation].copy())
         _, info, term, _ = _run(env, actions, 12.0)
         outcome[safety] = info
@@ -128,3 +128,44 @@ def test_bad_settings():
         LaneChangeEnv(obstacle_speed_max_mps=25.0)
     with pytest.raises(ValueError, match="invalid action"):
         _env().step(3)
+
+
+def test_a_second_change_during_a_change_is_relative_to_the_lane_the_ego_is_in():
+    """Left twice at once from lane 0 of three: the second "left" comes while the ego is still
+    nearer lane 0, so it targets lane 1 again (no double change, no second penalty); once the ego
+    is in lane 1 a "left" goes on to lane 2 (as highway-env's lane index)."""
+    env = _env(n_lanes=3)
+    env.set_situation(0, Actors.empty())
+    _, r1, _, _, info = env.step(LEFT)
+    assert info["target_lane"] == 1 and info["lane_changes"] == 1
+    _, r2, _, _, info = env.step(LEFT)
+    assert info["target_lane"] == 1 and info["lane_changes"] == 1   # the ego is still nearer lane 0
+    assert r2 == pytest.approx(0.05 * 4.0, abs=0.02)                 # no lane-change penalty
+    for _ in range(15):
+        _, _, _, _, info = env.step(IDLE)
+    assert env.low.ego().y_m == pytest.approx(4.0, abs=0.15)
+    _, _, _, _, info = env.step(LEFT)
+    assert info["target_lane"] == 2 and info["lane_changes"] == 2
+    from ecu.controllers.ddqn_decision import next_target_lane
+    assert [next_target_lane(1, y, a, 3, 4.0) for y, a in ((5.0, LEFT), (5.0, RIGHT), (9.0, LEFT), (-1.0, RIGHT),
+                                                            (3.0, IDLE))] == [2, 0, 1, 1, 1]
+
+
+def test_a_change_into_a_lane_without_a_free_gap_is_not_made():
+    """A slower car in the next lane 3 m behind the ego: "left" is not carried out (no change,
+    no penalty); 30 m behind it is; with gap_check=False it always is."""
+    def car(dx):
+        return Actors([dx], [4.0], [0.0], [12.0], [0.0], [4.5], [1.8], ("vehicle",))
+
+    for dx, gap_check, changed in ((-3.0, True, False), (-30.0, True, True), (-3.0, False, True),
+                                   (10.0, True, False), (25.0, True, True)):
+        env = _env(n_lanes=2, gap_check=gap_check)
+        env.set_situation(0, car(dx))
+        _, r, _, _, info = env.step(LEFT)
+        assert (info["target_lane"] == 1) == changed, (dx, gap_check)
+        assert (info["lane_changes"] == 1) == changed
+    from ecu.controllers.ddqn_decision import gap_is_free
+    # 4.65 m of half lengths + 2 m + 1 s x 8 m/s closing speed = 14.65 m for a slower car ahead
+    assert not gap_is_free(0.0, 20.0, 4.0, 4.0, [14.6], [4.0], [12.0])
+    assert gap_is_free(0.0, 20.0, 4.0, 4.0, [14.7], [4.0], [12.0])
+    assert gap_is_free(0.0, 20.0, 4.0, 4.0, [0.0], [8.0], [12.0])   # two lanes over: not in the way
