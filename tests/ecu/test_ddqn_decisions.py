@@ -1,5 +1,6 @@
-"""The "ddqn_crosswalk" decision slot builds the crosswalk task's observation from the rig's inputs
-(the ego state and the object list) and carries out the policy's go / stop."""
+"""The DDQN decision slots: "ddqn_crosswalk" builds the crosswalk task's observation from the
+rig's inputs (the ego state and the object list) and carries out the policy's go / stop;
+"ddqn_lane_change" changes lanes only into a free gap, as the training task does."""
 from __future__ import annotations
 
 import math
@@ -58,3 +59,28 @@ def test_the_slot_needs_the_crosswalk():
         make_controller("decision", "ddqn_crosswalk", None)
     with pytest.raises(ValueError, match=r"crosswalk_end_m must be \[x, y\]"):
         make_controller("decision", "ddqn_crosswalk", {"crosswalk_start_m": [0, 0], "crosswalk_end_m": [1]})
+
+
+class _AlwaysLeft:
+    obs_dim, n_actions = 25, 3
+
+    def act(self, obs):
+        return 1  # LEFT
+
+
+def test_the_lane_change_slot_changes_only_into_a_free_gap():
+    """The slot's gap check (the training task's): a car 3 m behind in the next lane refuses the
+    agent's "left"; 40 m behind it does not."""
+    dec = make_controller("decision", "ddqn_lane_change", {"n_lanes": 2, "policy": "lane2"})
+    dec.policy = _AlwaysLeft()
+    route = Route(np.array([[0.0, 0.0], [2000.0, 0.0]]), 20.0)
+    ego = EgoState(0.0, 100.0, 0.0, 0.0, 20.0)
+    for dx, lane in ((-3.0, 0.0), (-40.0, 1.0)):
+        dec.reset()
+        car = TrackedObject(1, "vehicle", 0.0, 100.0 + dx, 4.0, 0.0, 12.0, 0.0, 4.5, 1.8)
+        d, dbg = dec.update(ego, [car], route)
+        assert dbg["target_lane"] == lane and d.lane_offset_m == 4.0 * lane
+    no_check = make_controller("decision", "ddqn_lane_change", {"n_lanes": 2, "policy": "lane2", "gap_check": False})
+    no_check.policy = _AlwaysLeft()
+    d, dbg = no_check.update(ego, [TrackedObject(1, "vehicle", 0.0, 97.0, 4.0, 0.0, 12.0, 0.0, 4.5, 1.8)], route)
+    assert dbg["target_lane"] == 1.0
