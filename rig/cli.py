@@ -157,10 +157,11 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from ecu.learning.agents import parse_overrides
-    from ecu.learning.train import TrainOptions, train
+    from ecu.learning.train import TrainOptions, parse_env_kwargs, train
     try:
         opts = TrainOptions(task=args.task, seed=args.seed, steps=args.steps, out=args.out, preset=args.preset,
-                            overrides=parse_overrides(args.set), checkpoint_every=args.checkpoint_every,
+                            overrides=parse_overrides(args.set), env_kwargs=parse_env_kwargs(args.env),
+                            checkpoint_every=args.checkpoint_every,
                             eval_episodes=args.eval_episodes, progress=not args.quiet)
         result = train(opts)
     except (RigError, ValueError) as exc:
@@ -202,6 +203,9 @@ def _add_learning_parsers(sub) -> None:
     t.add_argument("--preset", choices=["dqn", "ddqn"], default="ddqn", help="the seed's settings (default ddqn)")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one agent setting, e.g. eps_decay_steps=50000 or hidden=64,64 (repeatable)")
+    t.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                   help="a setting of the training environment, e.g. time_limit_s=40 (repeatable; "
+                        "rig eval uses the task's defaults)")
     t.add_argument("--checkpoint-every", type=int, default=50_000, metavar="STEPS", help="default 50000")
     t.add_argument("--eval-episodes", type=int, default=0, metavar="N",
                    help="evaluate the final policy on N held-out seeds for the model card (default: no)")

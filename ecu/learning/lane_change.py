@@ -94,8 +94,10 @@ class LaneChangeConfig:
     lane_width_m: float = 4.0
     ego_speed_mps: float = 20.0
     goal_distance_m: float = 600.0
-    # 600 m at 20 m/s take 30 s. (38 s, more than any car's speed on average, so that following a
-    # car fails, left the trained three-lane agent at 66 % success: truncated behind cars.)
+    # 600 m at 20 m/s take 30 s; following a 13 m/s car makes 45 s. The shipped three-lane agent
+    # was trained with 40 s (rig train --env time_limit_s=40), which following a car slower than
+    # about 13.2 m/s does not make, so that it learnt to overtake; with 45 s it learnt to follow,
+    # with 38 s (and no gap check) it reached only 66 %. It is evaluated with these 45 s.
     time_limit_s: float = 45.0
     obstacle_speed_min_mps: float = 12.0
     obstacle_speed_max_mps: float = 15.0

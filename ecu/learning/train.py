@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -88,6 +88,9 @@ class TrainOptions:
     out: Path | None = None
     preset: str = "ddqn"
     overrides: Mapping[str, Any] = field(default_factory=dict)   # AgentConfig fields
+    # settings of the training environment (gymnasium.make keywords, e.g. a shorter time limit as
+    # shaping); evaluation uses the task's defaults
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     checkpoint_every: int = 50_000      # environment steps
     log_every: int = 100                # learning steps per learning.csv row
     eval_episodes: int = 0              # > 0: evaluate the final policy (with the env's defaults) for the card
@@ -163,7 +166,7 @@ def train(opts: TrainOptions) -> TrainResult:
     env_id = resolve_task(opts.task)
     out = Path(opts.out) if opts.out is not None else default_out(opts.task, opts.preset, opts.seed)
     seed_everything(opts.seed)
-    env = make_env(opts.task)
+    env = make_env(opts.task, **dict(opts.env_kwargs))
     try:
         obs_shape, n_actions = check_spaces(env)
         out.mkdir(parents=True, exist_ok=True)
@@ -279,6 +282,7 @@ def _model_card(opts: TrainOptions, config, env_id: str, obs_shape, n_actions: i
         "task": opts.task, "env_id": env_id, "preset": opts.preset, "seed": opts.seed,
         "settings": config.as_dict(), "overrides": {k: (list(v) if isinstance(v, tuple) else v)
                                                      for k, v in opts.overrides.items()},
+        "env_kwargs": dict(opts.env_kwargs),
         "observation_shape": list(obs_shape), "n_actions": n_actions,
         "training": {"steps": opts.steps, "episodes": len(episodes), "learning_steps": n_learn,
                      "cpu_time_s": round(cpu_s, 2), "wall_time_s": round(wall_s, 2),
@@ -302,7 +306,30 @@ def _command(opts: TrainOptions) -> str:
     parts = ["rig", "train", opts.task, "--seed", str(opts.seed), "--steps", str(opts.steps), "--preset", opts.preset]
     for k, v in opts.overrides.items():
         parts += ["--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}"]
+    for k, v in opts.env_kwargs.items():
+        parts += ["--env", f"{k}={v}"]
     return " ".join(parts)
+
+
+def parse_env_kwargs(items: Sequence[str]) -> dict[str, Any]:
+    """``["time_limit_s=40"]`` -> {"time_limit_s": 40.0}: numbers as float (int when whole and
+    written without a point), true/false as bool, anything else as text; the environment checks
+    the keys and values."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--env takes KEY=VALUE, got {item!r}")
+        text = text.strip()
+        if text.lower() in ("true", "false"):
+            out[key] = text.lower() == "true"
+            continue
+        try:
+            out[key] = int(text) if text.lstrip("-").isdigit() else float(text)
+        except ValueError:
+            out[key] = text
+    return out
 
 
 def plot_curves(episodes: list[dict], out: Path, title: str = "") -> dict[str, str]:
@@ -360,6 +387,10 @@ def render_model_card(card: dict) -> str:
              "Load with `ecu.learning.agents.NumpyPolicy.load(path)`; `act(obs) -> int`.", "",
              f"Reproduce: `{card['command']}`", "", "## Settings", "", "| setting | value |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in card["settings"].items()]
+    if card.get("env_kwargs"):
+        lines += ["", "Training environment: `gymnasium.make(" + repr(card["env_id"]) + ", "
+                  + ", ".join(f"{k}={v!r}" for k, v in card["env_kwargs"].items())
+                  + ")`; evaluated with the task's defaults."]
     lines += ["", "## Training", "",
               f"- steps: {tr['steps']}, episodes: {tr['episodes']}, learning steps: {tr['learning_steps']}",
               f"- CPU time: {tr['cpu_time_s']} s (time.process_time), wall time: {tr['wall_time_s']} s, "

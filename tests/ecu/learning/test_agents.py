@@ -366,3 +366,16 @@ def test_cli_help_names_every_task_alias():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     help_text = sub.choices["train"].format_help() + sub.choices["eval"].format_help()
     assert all(alias in help_text for alias in TASKS)
+
+
+def test_training_environment_settings_are_parsed_and_checked_by_the_environment():
+    from ecu.learning.train import make_env, parse_env_kwargs
+    kw = parse_env_kwargs(["time_limit_s=40", "safety=false", "safety_controller=hocbf_qp", "n_lanes=3"])
+    assert kw == {"time_limit_s": 40, "safety": False, "safety_controller": "hocbf_qp", "n_lanes": 3}
+    env = make_env("lane3", **{k: v for k, v in kw.items() if k != "n_lanes"})
+    assert env.unwrapped.config.time_limit_s == 40.0 and env.unwrapped.max_steps == 200
+    env.close()
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_env_kwargs(["time_limit_s"])
+    with pytest.raises(ValueError, match="unknown parameter"):
+        make_env("lane3", bogus=1.0)
