@@ -87,6 +87,14 @@ def next_target_lane(target_lane: int, lateral_m: float, action: int, n_lanes: i
     return lane if lane_is_free is None or lane_is_free(lane) else target_lane
 
 
+def route_frame(route: Route):
+    """The road frame of a straight route (origin its first waypoint, x along its first segment),
+    as ``ecu.learning.observation.road_frame`` gives it: ((ox, oy), cos, sin)."""
+    from ecu.learning.observation import road_frame
+    pts = np.asarray(route.waypoints_m, dtype=float)
+    return road_frame((pts[0, 0], pts[0, 1]), math.atan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0]))
+
+
 @dataclass(frozen=True)
 class DdqnLaneChangeParams:
     policy: str = "lane3"  # a shipped policy's name (ecu/policies/NAME) or a policy.npz file (rig train)
@@ -125,11 +133,9 @@ class DdqnLaneChangeDecision:
         self.lane_changes = 0
 
     def observation(self, ego: EgoState, objects: Sequence[TrackedObject], route: Route) -> np.ndarray:
-        from ecu.learning.observation import kinematics_observation, road_frame
+        from ecu.learning.observation import kinematics_observation
         p = self.params
-        pts = np.asarray(route.waypoints_m, dtype=float)
-        heading = math.atan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0])
-        frame = road_frame((pts[0, 0], pts[0, 1]), heading)
+        frame = route_frame(route)
         (ox, oy), c, s = frame
         along = c * (ego.x_m - ox) + s * (ego.y_m - oy)
         togo = min(max((p.goal_distance_m - along) / p.goal_distance_m, -1.0), 1.0)
@@ -147,17 +153,15 @@ class DdqnLaneChangeDecision:
         action = self.policy.act(obs)
         free = None
         if p.gap_check:
-            pts = np.asarray(route.waypoints_m, dtype=float)
-            heading = math.atan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0])
-            c, s_ = math.cos(heading), math.sin(heading)
-            ex, ey = ego.x_m - pts[0, 0], ego.y_m - pts[0, 1]
-            ox = np.array([c * (o.x_m - pts[0, 0]) + s_ * (o.y_m - pts[0, 1]) for o in objects])
-            oy = np.array([-s_ * (o.x_m - pts[0, 0]) + c * (o.y_m - pts[0, 1]) for o in objects])
+            (ox, oy), c, s_ = route_frame(route)
+            ex, ey = ego.x_m - ox, ego.y_m - oy
+            ox_ = np.array([c * (o.x_m - ox) + s_ * (o.y_m - oy) for o in objects])
+            oy_ = np.array([-s_ * (o.x_m - ox) + c * (o.y_m - oy) for o in objects])
             ovx = np.array([c * o.vx_mps + s_ * o.vy_mps for o in objects])
-            evx = ego.speed_mps * math.cos(ego.yaw_rad - heading)
+            evx = ego.speed_mps * (math.cos(ego.yaw_rad) * c + math.sin(ego.yaw_rad) * s_)
 
             def free(lane: int) -> bool:
-                return gap_is_free(c * ex + s_ * ey, evx, lane * p.lane_width_m, p.lane_width_m, ox, oy, ovx)
+                return gap_is_free(c * ex + s_ * ey, evx, lane * p.lane_width_m, p.lane_width_m, ox_, oy_, ovx)
         lane = next_target_lane(self.target_lane, float(obs[0, 2]) * p.n_lanes * p.lane_width_m, action, p.n_lanes,
                                 p.lane_width_m, free)
         if lane != self.target_lane:
@@ -222,11 +226,9 @@ class DdqnCrosswalkDecision:
         self._last = None
 
     def observation(self, ego: EgoState, objects: Sequence[TrackedObject], route: Route) -> np.ndarray:
-        from ecu.learning.observation import crosswalk_span_m, kinematics_observation, road_frame
+        from ecu.learning.observation import crosswalk_span_m, kinematics_observation
         p = self.params
-        pts = np.asarray(route.waypoints_m, dtype=float)
-        heading = math.atan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0])
-        frame = road_frame((pts[0, 0], pts[0, 1]), heading)
+        frame = route_frame(route)
         (ox, oy), c, s = frame
         near, _ = crosswalk_span_m(frame, p.crosswalk_start_m, p.crosswalk_end_m, p.crosswalk_width_m)
         front = c * (ego.x_m - ox) + s * (ego.y_m - oy) + 0.5 * p.ego_length_m
