@@ -104,9 +104,15 @@ def build_key() -> str:
     return h.hexdigest()
 
 
-def default_cache_root() -> Path:
+def cache_dir(kind: str) -> Path:
+    """The rig's cache folder for ``kind`` (fmu, vehicle_batch, qp2d, casadi):
+    ``$VVE_RIG_CACHE/<kind>``, else ``~/.cache/vve-rig/<kind>``."""
     base = os.environ.get(CACHE_ENV)
-    return (Path(base) if base else Path.home() / ".cache" / "vve-rig") / "fmu"
+    return (Path(base) if base else Path.home() / ".cache" / "vve-rig") / kind
+
+
+def default_cache_root() -> Path:
+    return cache_dir("fmu")
 
 
 # --- variable table -----------------------------------------------------------------------------

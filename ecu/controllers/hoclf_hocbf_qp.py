@@ -167,6 +167,7 @@ from ecu.controllers import check_finite_fields, params_from_dict
 from ecu.controllers.hocbf_filter import circle_cover, object_circle_covers, select_nearest_objects
 from ecu.interfaces import EgoState, MotionCommand, TrackedObject
 from plant import vehicle_model as vm
+from plant.fmu_build import cache_dir
 from plant.vehicle_params import VehicleParams
 
 _STATUS_NO_QP = 0.0
@@ -420,11 +421,6 @@ class SingleTrackDesignModel:
                            ["est", "h", "Lf_h", "Lf2_h", "Lg_Lf_h", "clf"], {"cse": True})
 
 
-def _cache_root() -> Path:
-    base = os.environ.get("VVE_RIG_CACHE")
-    return (Path(base) if base else Path.home() / ".cache" / "vve-rig") / "casadi"
-
-
 def compiled(fn: ca.Function, cc: str = "gcc", flags: tuple[str, ...] = ("-O1",)) -> ca.Function:
     """``fn`` as generated C compiled into a shared library, cached by the sha256 of the source."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -434,7 +430,7 @@ def compiled(fn: ca.Function, cc: str = "gcc", flags: tuple[str, ...] = ("-O1",)
         cg.generate(tmp + os.sep)
         source = (Path(tmp) / f"{name}.c").read_bytes()
         key = hashlib.sha256(source + f"\n{cc} {' '.join(flags)} casadi {ca.__version__}".encode()).hexdigest()
-        lib = _cache_root() / key[:32] / f"{name}.so"
+        lib = cache_dir("casadi") / key[:32] / f"{name}.so"
         if not lib.is_file():
             lib.parent.mkdir(parents=True, exist_ok=True)
             partial = lib.parent / f".{name}.{os.getpid()}.so"

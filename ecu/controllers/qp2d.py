@@ -98,14 +98,9 @@ class CompiledQpError(RuntimeError):
     """qp2d.c could not be compiled or loaded here."""
 
 
-def cache_root() -> Path:
-    base = os.environ.get("VVE_RIG_CACHE")
-    return (Path(base) if base else Path.home() / ".cache" / "vve-rig") / "qp2d"
-
-
 @functools.lru_cache(maxsize=None)
 def _library() -> ctypes.CDLL:
-    from plant.fmu_build import _CFLAGS, FmuBuildError, _compiler_version, build_once, compile_shared_library
+    from plant.fmu_build import _CFLAGS, FmuBuildError, _compiler_version, build_once, cache_dir, compile_shared_library
 
     try:
         h = hashlib.sha256(b"vve-rig qp2d\n" + _SOURCE.read_bytes())
@@ -117,7 +112,7 @@ def _library() -> ctypes.CDLL:
                 lib = compile_shared_library(Path(tmp), [_SOURCE.name], _LIB, "the exact QP solver")
                 os.replace(lib, target)
 
-        path = build_once(cache_root() / h.hexdigest() / _LIB, build)
+        path = build_once(cache_dir("qp2d") / h.hexdigest() / _LIB, build)
         lib = ctypes.CDLL(str(path))
     except (FmuBuildError, OSError) as exc:
         raise CompiledQpError(f"qp2d.c: {exc}") from exc

@@ -101,11 +101,6 @@ class VehicleModelError(RuntimeError):
     """The batch library could not be built, or a vehicle's state became non-finite."""
 
 
-def cache_root() -> Path:
-    base = os.environ.get("VVE_RIG_CACHE")
-    return (Path(base) if base else Path.home() / ".cache" / "vve-rig") / "vehicle_batch"
-
-
 @functools.lru_cache(maxsize=None)
 def build_key() -> str:
     import casadi
@@ -144,8 +139,8 @@ def ensure_library() -> Path:
         key = build_key()
     except FmuBuildError as exc:
         raise VehicleModelError(str(exc)) from exc
-    from plant.fmu_build import build_once
-    return build_once(cache_root() / key / _LIB, _build)
+    from plant.fmu_build import build_once, cache_dir
+    return build_once(cache_dir("vehicle_batch") / key / _LIB, _build)
 
 
 @functools.lru_cache(maxsize=None)
