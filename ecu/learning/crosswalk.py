@@ -90,6 +90,7 @@ from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, Route
 from ecu.learning.low_level import EGO_LENGTH_M, Actors, LowLevel
 from ecu.learning.observation import crosswalk_span_m, kinematics_observation, road_frame
+from virtual_env.geometry import Footprint
 
 DECISION_TICKS = 20
 ACTION_NAMES = ("go", "stop")
@@ -158,10 +159,9 @@ class CrosswalkBrakeEnv(gym.Env):
         self.origin = (float(wp[0, 0]), float(wp[0, 1]))
         self.frame = road_frame((float(wp[0, 0]), float(wp[0, 1])), self.heading)
         cw = sc.map.crosswalks[0]
-        a, b = np.asarray(cw.start_m, dtype=float), np.asarray(cw.end_m, dtype=float)
-        self.cw_a, self.cw_len = (float(a[0]), float(a[1])), float(np.linalg.norm(b - a))
-        self.cw_dir = (float((b - a)[0] / self.cw_len), float((b - a)[1] / self.cw_len))
-        self.cw_half_width = 0.5 * cw.width_m
+        self.strip = Footprint.strip(cw.start_m, cw.end_m, cw.width_m)  # as the world and the guard see it
+        self.cw_len = self.strip.length_m
+        self.cw_dir = (math.cos(self.strip.yaw_rad), math.sin(self.strip.yaw_rad))
         self.s_near, self.s_far = crosswalk_span_m(self.frame, cw.start_m, cw.end_m, cw.width_m)
         self.ped_paths = [(np.asarray(p.path_m[0], dtype=float), np.asarray(p.path_m[1], dtype=float)) for p in peds]
         self.ped_sizes = [(p.length_m, p.width_m) for p in peds]
@@ -170,7 +170,7 @@ class CrosswalkBrakeEnv(gym.Env):
         self.low = LowLevel(safety=c.safety, safety_params=safety_params,
                             safety_name=sc.ecu.safety if sc.ecu.safety != "none" else "hocbf_qp",
                             vehicle_backend=c.vehicle_backend,
-                            crosswalk_guard=CrosswalkGuard.from_map(sc.map.crosswalks[:1], EGO_LENGTH_M)
+                            crosswalk_guard=CrosswalkGuard([self.strip], EGO_LENGTH_M)
                             if c.crosswalk_guard else None)
         self.start = sc.ego.start
         self.start_speed = sc.ego.start_speed_mps
@@ -195,14 +195,7 @@ class CrosswalkBrakeEnv(gym.Env):
 
     def on_crosswalk(self) -> list[bool]:
         """Per pedestrian: its centre is inside the crosswalk's rectangle."""
-        a = self.actors
-        (ax, ay), (ux, uy) = self.cw_a, self.cw_dir
-        out = []
-        for x, y in zip(a.x_m, a.y_m):
-            along = (x - ax) * ux + (y - ay) * uy
-            across = -(x - ax) * uy + (y - ay) * ux
-            out.append(-1e-9 <= along <= self.cw_len + 1e-9 and abs(across) <= self.cw_half_width + 1e-9)
-        return out
+        return [self.strip.contains(float(x), float(y)) for x, y in zip(self.actors.x_m, self.actors.y_m)]
 
     # --- episode set-up -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
