@@ -327,6 +327,15 @@ def test_params_are_checked():
     assert HocbfSafetyFilter({"margin_m": 0.5}).params.margin_m == 0.5
 
 
+def _random_crossing(rng, k, speed_min_mps, x_min_m, max_objects, steer_max_rad):
+    """A random step k: the ego near the origin heading east, 1..max_objects moving objects ahead
+    (x from x_min_m to 40 m), a random nominal command."""
+    ego = EgoState(0.01 * k, 0.0, 0.0, rng.uniform(-0.1, 0.1), rng.uniform(speed_min_mps, 15.0), rng.uniform(-0.1, 0.1))
+    objs = [_obj(rng.uniform(x_min_m, 40.0), rng.uniform(-6.0, 6.0), rng.uniform(-5, 5), rng.uniform(-5, 5), oid=i)
+            for i in range(int(rng.integers(1, max_objects + 1)))]
+    return ego, objs, MotionCommand(rng.uniform(-1.0, 2.0), rng.uniform(-steer_max_rad, steer_max_rad))
+
+
 def test_the_exact_solver_and_osqp_give_the_same_command():
     """Random crossing and standing objects: both solvers' commands agree to OSQP's accuracy and
     meet every row (the exact one to rounding)."""
@@ -334,10 +343,7 @@ def test_the_exact_solver_and_osqp_give_the_same_command():
     exact, admm = HocbfSafetyFilter({"solver": "exact"}), HocbfSafetyFilter({"solver": "osqp"})
     solved = 0
     for k in range(300):
-        ego = EgoState(0.01 * k, 0.0, 0.0, rng.uniform(-0.1, 0.1), rng.uniform(3.0, 15.0), rng.uniform(-0.1, 0.1))
-        objs = [_obj(rng.uniform(6.0, 40.0), rng.uniform(-6.0, 6.0), rng.uniform(-5, 5), rng.uniform(-5, 5), oid=i)
-                for i in range(int(rng.integers(1, 6)))]
-        nominal = MotionCommand(rng.uniform(-1.0, 2.0), rng.uniform(-0.1, 0.1))
+        ego, objs, nominal = _random_crossing(rng, k, speed_min_mps=3.0, x_min_m=6.0, max_objects=5, steer_max_rad=0.1)
         a, da = exact.update(ego, nominal, objs)
         b, db = admm.update(ego, nominal, objs)
         if da["qp_status"] == 1.0 and db["qp_status"] == 1.0:
@@ -386,10 +392,8 @@ def test_the_compiled_and_numpy_exact_solvers_agree():
     assert (c_filt.exact_backend, np_filt.exact_backend) == ("c", "numpy")
     solved = fallbacks = 0
     for k in range(400):
-        ego = EgoState(0.01 * k, 0.0, 0.0, rng.uniform(-0.1, 0.1), rng.uniform(0.0, 15.0), rng.uniform(-0.1, 0.1))
-        objs = [_obj(rng.uniform(3.0, 40.0), rng.uniform(-6.0, 6.0), rng.uniform(-5, 5), rng.uniform(-5, 5), oid=i)
-                for i in range(int(rng.integers(1, 13)))]
-        nominal = MotionCommand(rng.uniform(-1.0, 2.0), rng.uniform(-0.2, 0.2))
+        ego, objs, nominal = _random_crossing(rng, k, speed_min_mps=0.0, x_min_m=3.0, max_objects=12,
+                                              steer_max_rad=0.2)
         a, da = c_filt.update(ego, nominal, objs)
         b, db = np_filt.update(ego, nominal, objs)
         assert da["qp_status"] == db["qp_status"] and da["fallback"] == db["fallback"]
