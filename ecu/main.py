@@ -20,11 +20,14 @@ from ecu.actuation import accel_to_torques
 from ecu.controllers import make_controller
 from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, EgoState, MotionCommand, Route, TrackedObject, offset_route
-from rig.process_loop import RigProcess, process_main
-from rig.watchdog import InputWatchdog
-from rig.run_config import RunConfig
+from virtual_env.gnss_pose import GnssPoseTracker
+from runtime.process_loop import RigProcess, process_main
+from runtime.watchdog import InputWatchdog
+from runtime.run_config import RunConfig
 from transport import udp_codec
-from transport.links import CanLinkEnd, UdpLinkEnd
+from transport.gnss_link import open_gnss_receiver
+from transport.gnss_fix import FixQuality
+from transport.links import CanLinkEnd, UdpLinkEnd, build_impairments
 from transport.udp_link import UdpEndpoint
 
 log = logging.getLogger("ecu")
@@ -44,7 +47,7 @@ class EcuProcess(RigProcess):
     def __init__(self, cfg: RunConfig) -> None:
         super().__init__(cfg)
         sc = self.scenario
-        imps = self.impairments()
+        imps = build_impairments(cfg.options.get("impairment", {}), self.name, cfg.seed)
         self.can = CanLinkEnd.open(cfg.can, "ECU", self.sent, self.record, imps, repeat=self.rate_scale)
         self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("ecu"), cfg.udp_address("world")),
                               sends=[udp_codec.EgoState.NAME], receives=[udp_codec.ObjectList.NAME],
@@ -200,11 +203,10 @@ class _VveEgoSource:
     GNSS_STALE_PERIODS = 3  # no epoch for three GNSS periods: the vehicle state is stale
 
     def __init__(self, cfg: RunConfig, proc: "EcuProcess") -> None:
-        from rig.vve import open_gnss_input
-        from transport.gnss_trace import FixQuality
         vve = cfg.options["vve"]
         self.proc = proc
-        self.link, self.tracker = open_gnss_input(cfg, "ecu")
+        self.link = open_gnss_receiver(cfg, "ecu")
+        self.tracker = GnssPoseTracker.from_options(vve)
         proc.readers.append(self.link)
         self.min_quality = FixQuality[vve["min_quality"]]
         self.timeout_s = float(vve["fix_lost_timeout_s"])

@@ -22,30 +22,25 @@ binaries, modelDescription.xml and zip.
 from __future__ import annotations
 
 import argparse
-import fcntl
 import functools
 import hashlib
 import logging
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
 import uuid
 import zipfile
 from pathlib import Path
-from typing import Callable, Sequence
+
 from xml.sax.saxutils import quoteattr
+
+from runtime.native_build import (CACHE_ENV, CFLAGS, NativeBuildError, build_once, cache_dir,
+                                  compile_shared_library, compiler_version)
 
 MODEL_IDENTIFIER = "VehicleSingleTrack"
 FMU_FILENAME = f"{MODEL_IDENTIFIER}.fmu"
-CACHE_ENV = "VVE_RIG_CACHE"
-_CC = os.environ.get("CC", "gcc")
-# -ffp-contract=off: no fused multiply-adds, so the C code computes what CasADi's own evaluation does;
-# -fno-math-errno: sqrt inlined and sin/cos pairs fused into sincos (nothing here reads errno)
-_CFLAGS = ("-O2", "-shared", "-fPIC", "-std=c99", "-fvisibility=hidden", "-ffp-contract=off", "-fno-math-errno",
-           "-DCASADI_SYMBOL_EXPORT=", "-Wall", "-Wno-unused-variable", "-Wno-unused-function")
 _HERE = Path(__file__).resolve().parent
 _KEY_SOURCES = ("vehicle_model.py", "vehicle_params.py", "fmu_build.py", "fmi2_cs_wrapper.c")
 _FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
@@ -64,7 +59,7 @@ _UNITS: dict[str, dict[str, int]] = {
 log = logging.getLogger(__name__)
 
 
-class FmuBuildError(RuntimeError):
+class FmuBuildError(NativeBuildError):
     """The FMU could not be generated or compiled."""
 
 
@@ -80,17 +75,6 @@ def fmi_header_dir() -> Path:
 
 
 @functools.lru_cache(maxsize=None)
-def _compiler_version() -> str:
-    try:
-        out = subprocess.run([_CC, "--version"], check=True, capture_output=True, text=True,
-                             env={**os.environ, "LC_ALL": "C"})
-        machine = subprocess.run([_CC, "-dumpmachine"], check=True, capture_output=True, text=True)
-    except (OSError, subprocess.CalledProcessError) as exc:
-        raise FmuBuildError(f"C compiler {_CC!r} is not usable: {exc}") from exc
-    return out.stdout.strip() + "\n" + machine.stdout.strip()
-
-
-@functools.lru_cache(maxsize=None)
 def build_key() -> str:
     """sha256 over everything the FMU's bytes depend on."""
     import casadi
@@ -100,15 +84,8 @@ def build_key() -> str:
         h.update(name.encode() + b"\n" + (_HERE / name).read_bytes())
     for name in _FMI_HEADERS:
         h.update(name.encode() + b"\n" + (fmi_header_dir() / name).read_bytes())
-    h.update(f"casadi {casadi.__version__}\n{_compiler_version()}\n{' '.join(_CFLAGS)}\n".encode())
+    h.update(f"casadi {casadi.__version__}\n{compiler_version()}\n{' '.join(CFLAGS)}\n".encode())
     return h.hexdigest()
-
-
-def cache_dir(kind: str) -> Path:
-    """The rig's cache folder for ``kind`` (fmu, vehicle_batch, qp2d, casadi):
-    ``$VVE_RIG_CACHE/<kind>``, else ``~/.cache/vve-rig/<kind>``."""
-    base = os.environ.get(CACHE_ENV)
-    return (Path(base) if base else Path.home() / ".cache" / "vve-rig") / kind
 
 
 def default_cache_root() -> Path:
@@ -318,38 +295,6 @@ def build_fmu(out_path: Path, work_dir: Path | None = None) -> Path:
                  *[(f"sources/{name}", work / name) for name in source_files]]
         _write_zip(out_path, files)
     return out_path
-
-
-def build_once(target: Path, build: Callable[[Path], None]) -> Path:
-    """``target``, built first with ``build(target)`` unless it exists: under a lock file in its
-    folder, so that concurrent processes (parallel rig runs, tests) build a cache entry once."""
-    if target.is_file():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with open(target.parent / ".lock", "a+") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            if not target.is_file():  # another process may have built it while we waited
-                build(target)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-    return target
-
-
-def compile_shared_library(work: Path, sources: Sequence[str], output: str, label: str,
-                           extra_flags: Sequence[str] = ()) -> Path:
-    """Compile C ``sources`` (in ``work``) into the shared library ``work / output`` with the
-    build's compiler and flags; returns its path. Compiler warnings are logged."""
-    cmd = [_CC, *_CFLAGS, *extra_flags, "-I.", *sources, "-o", output, "-lm"]
-    try:
-        res = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env={**os.environ, "LC_ALL": "C"})
-    except OSError as exc:
-        raise FmuBuildError(f"cannot run {_CC}: {exc}") from exc
-    if res.returncode != 0:
-        raise FmuBuildError(f"compiling {label} failed ({' '.join(cmd)}):\n{res.stderr}")
-    if res.stderr.strip():
-        log.warning("compiler warnings while building %s:\n%s", label, res.stderr)
-    return work / output
 
 
 def ensure_fmu(cache_dir: Path | None = None) -> Path:

@@ -15,11 +15,15 @@ import sys
 from pathlib import Path
 
 from plant.fmu_vehicle import VehicleFmu
+from plant.rtk_receiver import RtkNoiseModel, RtkReceiver
 from plant.vehicle_params import VehicleParams
-from rig.process_loop import RigProcess, process_main
-from rig.watchdog import InputWatchdog
-from rig.run_config import RunConfig
-from transport.links import CanLinkEnd
+from runtime.angles import wrap_angle
+from runtime.process_loop import RigProcess, process_main
+from runtime.watchdog import InputWatchdog
+from runtime.run_config import RunConfig
+from transport.gnss_link import open_gnss_sender
+from transport.links import CanLinkEnd, build_impairments
+from virtual_env.frame_transform import transform_from_options
 
 log = logging.getLogger("plant")
 
@@ -30,17 +34,13 @@ WATCHDOG_RECOVER_FRAMES = 10
 SAFE_DECEL_MPS2 = 4.0
 
 
-def wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 class PlantProcess(RigProcess):
     name = "plant"
 
     def __init__(self, cfg: RunConfig) -> None:
         super().__init__(cfg)
         sc = self.scenario
-        self.can = CanLinkEnd.open(cfg.can, "PLANT", self.sent, self.record, self.impairments(),
+        self.can = CanLinkEnd.open(cfg.can, "PLANT", self.sent, self.record, build_impairments(cfg.options.get("impairment", {}), self.name, cfg.seed),
                                    repeat=self.rate_scale)
         self.readers = [self.can]
         start = sc.ego.start
@@ -55,8 +55,6 @@ class PlantProcess(RigProcess):
         self.rtk = self.gnss = None
         vve = cfg.options.get("vve")
         if vve and vve["mode"] == "closed_loop":  # the plant plays the real car, seen through its receiver
-            from plant.rtk_receiver import RtkNoiseModel, RtkReceiver
-            from rig.vve import open_gnss_sender, transform_from_options
             self.rtk = RtkReceiver(transform_from_options(vve), vve["utc_tod_at_start_s"],
                                    RtkNoiseModel(**vve["noise"]), cfg.seed)
             self.gnss = open_gnss_sender(cfg, self.sent, self.record)
@@ -103,7 +101,7 @@ class PlantProcess(RigProcess):
         send("WheelSpeeds", {"WheelSpeedFront": o["omega_front_radps"],
                              "WheelSpeedRear": o["omega_rear_radps"]}, t_ns)
         send("VehiclePosition", {"PosX": o["x_m"], "PosY": o["y_m"]}, t_ns)
-        send("VehicleHeading", {"Yaw": wrap_pi(o["yaw_rad"])}, t_ns)
+        send("VehicleHeading", {"Yaw": wrap_angle(o["yaw_rad"])}, t_ns)
         if self.rtk is not None:
             c, s = math.cos(o["yaw_rad"]), math.sin(o["yaw_rad"])
             self.rtk.observe(t_s, o["x_m"], o["y_m"], 0.0, c * o["vx_mps"] - s * o["vy_mps"],

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from transport.gnss_trace import FixQuality, GnssFix, TimeBase
+from transport.gnss_fix import FixQuality, GnssFix, TimeBase
 from virtual_env.frame_transform import FrameTransform
 
 

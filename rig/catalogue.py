@@ -31,7 +31,7 @@ class CatalogueOptions:
 
 
 def catalogue_scenarios() -> list[str]:
-    from rig.scenario import SCENARIO_DIR, load_scenario
+    from runtime.scenario import SCENARIO_DIR, load_scenario
     names = []
     for path in sorted(SCENARIO_DIR.glob("*.toml")):
         if load_scenario(str(path)).catalogue:
@@ -100,7 +100,7 @@ def write_table(rows: list[dict], found: dict, out: Path) -> str:
 
 def catalogue(opts: CatalogueOptions) -> int:
     names = opts.scenarios or catalogue_scenarios()
-    from rig.scenario import load_scenario
+    from runtime.scenario import load_scenario
     for n in names:
         load_scenario(n)  # a broken file fails here, with its own error
     opts.out.mkdir(parents=True, exist_ok=True)

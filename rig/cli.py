@@ -7,7 +7,7 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-from rig.errors import RigError, ScenarioError
+from runtime.errors import RigError, ScenarioError
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -122,7 +122,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
-    from rig.scenario import SCENARIO_DIR, load_scenario
+    from runtime.scenario import SCENARIO_DIR, load_scenario
     status = 0
     for path in sorted(SCENARIO_DIR.glob("*.toml")):
         try:
@@ -174,7 +174,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from ecu.learning.evaluate import EvalOptions, evaluate, format_table
+    from ecu.learning.evaluate import EvalOptions, evaluate
+    from ecu.learning.model_card import format_table
     try:
         res = evaluate(EvalOptions(task=args.task, weights=args.weights, episodes=args.episodes, seed0=args.seed0,
                                    cbf=not args.no_cbf, out=args.out, update_card=args.update_card,

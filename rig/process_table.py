@@ -17,13 +17,13 @@ class ProcessSpec:
 
 
 PROCESSES: tuple[ProcessSpec, ...] = (
-    ProcessSpec("recorder", "rig.recorder", "the lab's data logger", lockstep=False),
+    ProcessSpec("recorder", "recorder.main", "the lab's data logger", lockstep=False),
     ProcessSpec("plant", "plant.main", "dSPACE Scalexio running the vehicle model", lockstep=True),
     ProcessSpec("ecu", "ecu.main", "dSPACE MicroAutobox (the ECU)", lockstep=True),
     ProcessSpec("world", "virtual_env.main", "the CARLA PC (virtual world, VRUs, sensors)", lockstep=True),
 )
 # VVE replay: a recorded GNSS trace plays the real car, so the receiver stands where the plant was.
-GNSS_REPLAYER = ProcessSpec("gnss", "rig.gnss_replayer", "the real car's RTK receiver (a recorded trace)",
+GNSS_REPLAYER = ProcessSpec("gnss", "gnss_replayer.main", "the real car's RTK receiver (a recorded trace)",
                             lockstep=True)
 VVE_REPLAY_PROCESSES: tuple[ProcessSpec, ...] = (PROCESSES[0], GNSS_REPLAYER, *PROCESSES[2:])
 # The rig's own loopback CAN bus, started first where the kernel has no SocketCAN.

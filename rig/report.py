@@ -53,7 +53,7 @@ Definitions (as the world computes them, docs/world_metrics.md):
   curves cross, ego and VRU would reach the zone together; ``|TTZ_ego - TTZ_vru|`` is the
   time-to-zone gap whose minimum the summary reports.
 
-The recording is read with :func:`rig.recorder.recover_messages`, a stream reader that never seeks,
+The recording is read with :func:`recorder.recovery.recover_messages`, a stream reader that never seeks,
 so the recording of a killed recorder (no MCAP summary section) still reports, up to its last whole
 chunk; the page says so. Besides the PNGs the report folder gets ``report.html`` (self-contained:
 the images are embedded and also linked), ``report.json`` (the key moments and figures, for
@@ -77,7 +77,7 @@ from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import numpy as np
 
-from rig.errors import RigError
+from runtime.errors import RigError
 
 if TYPE_CHECKING:
     from virtual_env.frame_transform import FrameTransform
@@ -168,7 +168,7 @@ class Recording:
 
 def read_recording(path: Path) -> Recording:
     """Every message of ``path`` without seeking (a recording cut short still reads)."""
-    from rig.recorder import recover_messages
+    from recorder.recovery import recover_messages
     try:
         with open(path, "rb") as f:
             head = f.read(len(MCAP_MAGIC))
@@ -973,7 +973,7 @@ def _vve_options(view: RunView) -> dict | None:
 def _real_fixes(rec: Recording, transform: FrameTransform, t0_utc_s: float | None, heading0_rad: float | None) -> FixTrack | None:
     """/gnss/world as the real path (see the section comment); repeated or older epochs skipped, as
     the receivers skip them."""
-    from transport.gnss_trace import FixQuality, GnssFix
+    from transport.gnss_fix import FixQuality, GnssFix
     from virtual_env.frame_transform import geodetic_to_enu, select_heading
     from virtual_env.gnss_pose import tod_difference_s
     fixes, sent_at = [], []
@@ -1059,7 +1059,7 @@ def load_vve(view: RunView) -> VveView | None:
     opts = _vve_options(view)
     if opts is None:
         return None
-    from rig.vve import transform_from_options
+    from virtual_env.frame_transform import transform_from_options
     rec = view.recording
     transform = transform_from_options(opts)
     t0 = _number(opts.get("utc_tod_at_start_s"))

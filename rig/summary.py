@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 
 from transport import udp_codec
+from transport.message_table import message_consumers
 
 MAX_VRU_LINES = 5  # the closest ones; the summary must fit one screen
 
@@ -77,7 +78,6 @@ def build_summary(sup, wall_total_s: float) -> dict:
     world = reports.get("world", {})
     links = _link_table({k: v for k, v in reports.items() if k != "recorder"})
     # VVE replay: the ECU's commands go on the bus for the real car; no rig process receives them
-    from rig.supervisor import message_consumers
     consumers = message_consumers()
     for msgs in links.values():
         for msg, c in msgs.items():
@@ -93,7 +93,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
             problems.append(f"no final report from {name}")
     recovery = None
     if sup.procs and recorder is None:
-        from rig.recorder import recovery_report
+        from recorder.recovery import recovery_report
         recovery = recovery_report(sup.run_dir)
         if recovery["complete"]:
             problems.append("the recorder did not report")
@@ -101,7 +101,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
             known = (f"{recovery['recovered']} of {recovery['written']} records written "
                      f"({recovery['recovered_pct']} %)") if recovery["written"] else f"{recovery['recovered']} records"
             problems.append(f"the recorder did not report; run.mcap is unfinished: a stream reader "
-                            f"(rig.recorder.recover_messages) recovers {known}")
+                            f"(recorder.recovery.recover_messages) recovers {known}")
     elif recorder and recorder.get("missing"):
         problems.append(f"records missing from run.mcap: {recorder['missing']}")
 

@@ -22,12 +22,13 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
-from rig.control_plane import ControlPlane, key_source, open_session
-from rig.errors import RigError, RigInitializationError, RigOperationError, RigTimeoutError
 from rig.process_table import CAN_BUS_MODULE, processes_for
-from rig.run_config import CanConfig, RunConfig
-from rig.scenario import Scenario, load_scenario
-from transport import udp_codec
+from rig.vve import VveOptions, prepare_vve
+from runtime.control_plane import ControlPlane, key_source, open_session
+from runtime.errors import RigError, RigInitializationError, RigOperationError, RigTimeoutError
+from runtime.run_config import CanConfig, RunConfig
+from runtime.scenario import Scenario, load_scenario
+from transport.message_table import message_consumers
 
 log = logging.getLogger("rig")
 
@@ -58,7 +59,7 @@ class UpOptions:
     lateral: str | None = None                          # overrides the scenario's ecu.lateral
     impairment: dict = field(default_factory=dict)      # link -> ImpairmentSpec.to_dict()
     rate_scale: int = 1                                 # every periodic message sent this many times per cycle
-    vve: "VveOptions | None" = None                     # VVE mode: a recorded GNSS trace plays the car
+    vve: VveOptions | None = None                     # VVE mode: a recorded GNSS trace plays the car
     options: dict = field(default_factory=dict)
 
 
@@ -87,19 +88,6 @@ def new_run_dir(scenario: str, out: Path | None) -> Path:
     return out
 
 
-def message_consumers() -> dict[str, str]:
-    """Message name -> the process that receives it (from the DBC and the datagram table)."""
-    from transport.can_codec import VehicleCanCodec
-    codec = VehicleCanCodec()
-    consumers = {m: "plant" for m in codec.messages_received_by("PLANT")}
-    consumers.update({m: "ecu" for m in codec.messages_received_by("ECU")})
-    for t in udp_codec.DATAGRAM_TYPES.values():
-        consumers[t.NAME] = t.RECEIVER
-    from transport.gnss_link import GNSS_MESSAGES
-    consumers.update({name: dest for dest, name in GNSS_MESSAGES.items()})
-    return consumers
-
-
 class Supervisor:
     def __init__(self, opts: UpOptions) -> None:
         self.opts = opts
@@ -110,7 +98,6 @@ class Supervisor:
         self.run_dir = new_run_dir(self.scenario.name, opts.out)
         self.vve: dict | None = None
         if opts.vve is not None:
-            from rig.vve import prepare_vve
             self.scenario, self.vve = prepare_vve(self.scenario, opts.vve, say=self._say)
         self.processes = processes_for(self.vve["mode"] if self.vve else None)
         self.lockstep_names = tuple(p.name for p in self.processes if p.lockstep)
@@ -175,7 +162,7 @@ class Supervisor:
         """Build each of the scenario's controllers once, so a bad name or parameter is a
         scenario error naming the key, not a process that dies at start."""
         from ecu.controllers import SLOTS, known_controllers, make_controller
-        from rig.errors import ScenarioError
+        from runtime.errors import ScenarioError
         ecu = self.scenario.ecu
         for slot in SLOTS:
             name = getattr(ecu, slot)

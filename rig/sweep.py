@@ -251,7 +251,7 @@ def check_delay_tolerance(rows: list[dict], delay_s: float = 0.3) -> tuple[bool,
 
 
 def sweep(opts: SweepOptions) -> int:
-    from rig.scenario import load_scenario
+    from runtime.scenario import load_scenario
     load_scenario(opts.scenario)  # fail early with the file's own error
     grid = build_grid(opts)
     opts.out.mkdir(parents=True, exist_ok=True)

@@ -28,22 +28,19 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.errors import RigError
-from rig.scenario import ActorSpec, Scenario, Trigger
-from transport.gnss_trace import FixQuality, GnssFix, ReadStats, TimeBase, read_trace
+from plant.rtk_receiver import RtkNoiseModel
+from runtime.errors import VveError
+from runtime.scenario import ActorSpec, Scenario, Trigger
+from transport.gnss_fix import FixQuality, GnssFix
 from virtual_env.actors import Polyline, crossing_point
-from virtual_env.frame_transform import FrameTransform, bearing_rad, geodetic_to_enu
+from virtual_env.frame_transform import FrameTransform, bearing_rad, geodetic_to_enu, transform_from_options, yaw_to_heading
+from virtual_env.gnss_pose import GnssPoseTracker
+from virtual_env.trace_segment import SECONDS_PER_DAY, load_trace
 
-GPS_UTC_LEAP_S = 18.0          # GPST - UTC since 2017-01-01
-SECONDS_PER_DAY = 86_400.0
 START_SPEED_FRACTION = 0.8
 MIN_START_SPEED_MPS = 1.0
 HEADING_TRACK_M = 2.0          # start heading: bearing to the first fix this far away
 QUALITY_NAMES = {q.name.lower(): q for q in FixQuality}
-
-
-class VveError(RigError):
-    """A trace or a VVE option that cannot be used, with what was wrong."""
 
 
 DEFAULT_DATUM = (40.0, -83.0, 220.0)  # a test lot; closed loop only needs some place on Earth
@@ -80,51 +77,6 @@ class VveOptions:
         if self.fix_lost_timeout_s is not None and not (math.isfinite(self.fix_lost_timeout_s)
                                                          and self.fix_lost_timeout_s > 0):
             raise VveError(f"the fix-lost timeout must be > 0 s, got {self.fix_lost_timeout_s}")
-
-
-def utc_fixes(fixes: list[GnssFix]) -> list[GnssFix]:
-    """Times as UTC time of day (GPST traces lose the leap seconds; week times become times of day)."""
-    out = []
-    for f in fixes:
-        t = f.t_s
-        if f.time_base in (TimeBase.GPST_TIME_OF_DAY, TimeBase.GPST_TIME_OF_WEEK):
-            t -= GPS_UTC_LEAP_S
-        out.append(replace(f, t_s=t % SECONDS_PER_DAY, time_base=TimeBase.UTC_TIME_OF_DAY))
-    return out
-
-
-def fill_motion(fixes: list[GnssFix]) -> list[GnssFix]:
-    """Speed and course over ground from the neighbouring fixes where the trace has none (central
-    differences on the tangent plane; one-sided at the ends)."""
-    if len(fixes) < 2 or all(f.speed_mps is not None and f.course_deg is not None for f in fixes):
-        return list(fixes)
-    lat = np.array([f.lat_deg for f in fixes])
-    lon = np.array([f.lon_deg for f in fixes])
-    t = np.array([f.t_s for f in fixes])
-    e, n, _ = geodetic_to_enu(lat, lon, np.zeros_like(lat), lat[0], lon[0], 0.0)
-    out = []
-    for i, f in enumerate(fixes):
-        a, b = max(i - 1, 0), min(i + 1, len(fixes) - 1)
-        dt = t[b] - t[a]
-        de, dn = e[b] - e[a], n[b] - n[a]
-        speed = math.hypot(de, dn) / dt if dt > 0 else 0.0
-        course = math.degrees(math.atan2(de, dn)) % 360.0
-        out.append(replace(f, speed_mps=f.speed_mps if f.speed_mps is not None else speed,
-                           course_deg=f.course_deg if f.course_deg is not None else course))
-    return out
-
-
-def load_trace(path: Path) -> tuple[list[GnssFix], ReadStats]:
-    path = Path(path)
-    if not path.is_file():
-        raise VveError(f"GNSS trace {path}: no such file")
-    try:
-        fixes, stats = read_trace(path)
-    except OSError as exc:
-        raise VveError(f"GNSS trace {path}: {exc}") from None
-    if len(fixes) < 2:
-        raise VveError(f"GNSS trace {path}: {len(fixes)} usable fixes (need 2 or more); reader counts: {stats}")
-    return fill_motion(utc_fixes(fixes)), stats
 
 
 def select_segment(fixes: list[GnssFix], trace_start_s: float | None, duration_s: float,
@@ -177,7 +129,6 @@ def make_transform(seg: list[GnssFix], heading0_rad: float, sc: Scenario, opts: 
 def virtual_path(seg: list[GnssFix], transform: FrameTransform, heading0_rad: float) -> np.ndarray:
     """(N, 4) [t_utc_tod, x, y, yaw] of every fix in the virtual frame, with the headings the
     receivers choose (``virtual_env.gnss_pose``): the reference a VVE run is checked against."""
-    from virtual_env.gnss_pose import GnssPoseTracker
     tracker = GnssPoseTracker(transform, seg[0].t_s, heading0_rad)
     rows = []
     for f in seg:
@@ -231,8 +182,6 @@ def prepare_closed_loop(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scen
     """Closed loop: the plant drives the scenario as usual, but the ECU and the world know the car
     only through its emulated RTK receiver's NMEA. The real (ENU) frame is the map frame turned and
     moved by the given transform (default: none) about the datum (default: ``DEFAULT_DATUM``)."""
-    from virtual_env.frame_transform import yaw_to_heading
-    from plant.rtk_receiver import RtkNoiseModel
     datum = opts.datum or DEFAULT_DATUM
     rot = opts.rotation_rad or 0.0
     off = opts.offset_m or (0.0, 0.0)
@@ -351,42 +300,3 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
         "trace_read": asdict(stats),
     }
     return sc_vve, vve
-
-
-def open_gnss_sender(cfg, sent: dict, record):
-    """The run's GNSS stream out (the replayer's, or the closed-loop plant's): one socket per
-    destination (``gnss_<dest>`` to ``<dest>_gnss``), with the ``gnss-<dest>`` impairments."""
-    from transport.gnss_link import GnssSender
-    from transport.links import build_impairments
-    from transport.udp_link import UdpEndpoint
-    imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
-    return GnssSender({dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
-                       for dest in ("ecu", "world")},
-                      sent, record, {link[5:]: imp for link, imp in imps.items()})
-
-
-def open_gnss_input(cfg, dest: str):
-    """``dest``'s ("ecu" or "world") GNSS link end and the pose tracker that places its fixes in
-    the virtual world with the run's one transform."""
-    from transport.gnss_link import GnssLinkEnd
-    from transport.udp_link import UdpEndpoint
-    from virtual_env.gnss_pose import GnssPoseTracker
-    vve = cfg.options["vve"]
-    link = GnssLinkEnd(UdpEndpoint(cfg.udp_address(f"{dest}_gnss"), cfg.udp_address(f"gnss_{dest}")), dest,
-                       vve["rate_hz"])
-    return link, GnssPoseTracker(transform_from_options(vve), vve["utc_tod_at_start_s"], vve["start_heading_rad"])
-
-
-def transform_from_options(vve: dict) -> FrameTransform:
-    t = vve["transform"]
-    return FrameTransform(t["datum_lat_deg"], t["datum_lon_deg"], t["datum_h_m"], t["rotation_rad"],
-                          t["offset_x_m"], t["offset_y_m"], tuple(t["lever_arm_m"]))
-
-
-def segment_fixes(vve: dict) -> list[GnssFix]:
-    """The fixes a run replays (re-read from the trace the config names)."""
-    fixes, _ = load_trace(Path(vve["trace"]))
-    t0 = fixes[0].t_s
-    start = vve["segment_start_s"]
-    first = next(i for i, f in enumerate(fixes) if f.t_s - t0 >= start - 1e-6)
-    return fixes[first:]

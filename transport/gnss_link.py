@@ -18,10 +18,10 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
 
-from rig.process_loop import InputReader
 from transport import nmea
-from transport.gnss_trace import GnssFix
+from transport.gnss_fix import GnssFix
 from transport.impairment import LinkImpairment
+from transport.links import Freshness, LinkEnd, build_impairments, impairment_stats
 from transport.udp_link import UdpEndpoint
 
 log = logging.getLogger(__name__)
@@ -44,7 +44,7 @@ def fix_record(fix: GnssFix) -> dict:
             "heading_deg": fix.heading_deg}
 
 
-class GnssSender:
+class GnssSender(LinkEnd):
     """Sends each epoch as one datagram to every destination (``dest -> UdpEndpoint``)."""
 
     def __init__(self, endpoints: dict[str, UdpEndpoint], sent: dict[str, int], record: Recorder,
@@ -57,12 +57,7 @@ class GnssSender:
     def send(self, fix: GnssFix, t_ns: int) -> None:
         payload = nmea.epoch_datagram(fix, talker=self.talker)
         for dest in self.endpoints:
-            item = (dest, payload, fix)
-            imp = self.impairments.get(dest)
-            if imp is None:
-                self._transmit(item, t_ns)
-            else:
-                imp.submit(item, t_ns / 1e9)
+            self._submit(dest, (dest, payload, fix), t_ns)
         self.pump(t_ns)
 
     def _transmit(self, item: tuple[str, bytes, GnssFix], t_ns: int) -> None:
@@ -72,13 +67,7 @@ class GnssSender:
         self._sent[name] += 1
         self._record(f"/gnss/{dest}", t_ns, {"nmea": payload.decode("ascii"), **fix_record(fix)})
 
-    def pump(self, t_ns: int) -> None:
-        for imp in self.impairments.values():
-            for item in imp.due(t_ns / 1e9):
-                self._transmit(item, t_ns)
-
     def stats(self) -> dict:
-        from transport.links import impairment_stats
         return {"impairment": impairment_stats({f"gnss-{d}": imp for d, imp in self.impairments.items()})}
 
     def shutdown(self) -> None:
@@ -92,7 +81,7 @@ class ReceivedFix:
     arrival_t_s: float  # the receiving process's frame time when it arrived
 
 
-class GnssLinkEnd(InputReader):
+class GnssLinkEnd(LinkEnd):
     """A process's GNSS input: parses, counts and keeps the latest fix (and every new one)."""
 
     def __init__(self, endpoint: UdpEndpoint, dest: str, rate_hz: float) -> None:
@@ -105,7 +94,6 @@ class GnssLinkEnd(InputReader):
         self.latest: ReceivedFix | None = None
         self.new_fixes: list[ReceivedFix] = []  # arrived since the caller last cleared it
         self._now_s = 0.0
-        from transport.links import Freshness
         self.freshness = Freshness({self.name: 1.0 / rate_hz})
 
     def poll(self, timeout: float) -> bool:
@@ -140,3 +128,18 @@ class GnssLinkEnd(InputReader):
                 "dropped": {self.name: self.errors[self.name]} if self.errors[self.name] else {},
                 "damage": {k[5:]: v for k, v in self.errors.items() if k.startswith("nmea_")},
                 "foreign": self.endpoint.stats.foreign_dropped}
+
+
+def open_gnss_sender(cfg, sent: dict, record):
+    """The run's GNSS stream out (the replayer's, or the closed-loop plant's): one socket per
+    destination (``gnss_<dest>`` to ``<dest>_gnss``), with the ``gnss-<dest>`` impairments."""
+    imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
+    return GnssSender({dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
+                       for dest in ("ecu", "world")},
+                      sent, record, {link[5:]: imp for link, imp in imps.items()})
+
+
+def open_gnss_receiver(cfg, dest: str) -> "GnssLinkEnd":
+    """``dest``'s ("ecu" or "world") end of the run's GNSS stream."""
+    return GnssLinkEnd(UdpEndpoint(cfg.udp_address(f"{dest}_gnss"), cfg.udp_address(f"gnss_{dest}")), dest,
+                       cfg.options["vve"]["rate_hz"])

@@ -26,83 +26,24 @@ Quality (normalised :class:`FixQuality`): see the tables in docs/gnss.md.
 from __future__ import annotations
 
 import datetime as _dt
-import enum
 import math
 import re
 import struct
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable
 
 from transport import nmea
+from transport.gnss_fix import FixQuality, GnssFix, TimeBase
+from transport.nmea import fix_from_sentences
 
 SECONDS_PER_DAY = 86_400.0
 SECONDS_PER_WEEK = 604_800.0
 
 
-class FixQuality(enum.IntEnum):
-    """Solution quality, ordered from worst to best."""
-
-    NONE = 0
-    SINGLE = 1
-    DGPS = 2
-    RTK_FLOAT = 3
-    RTK_FIXED = 4
-
-    @property
-    def gga_indicator(self) -> int:
-        """The GGA fix-quality digit that represents this quality."""
-        return _GGA_OF_QUALITY[self]
-
-    @property
-    def rmc_mode(self) -> str:
-        """The RMC/VTG mode indicator (NMEA 2.3+) that represents this quality."""
-        return _RMC_MODE_OF_QUALITY[self]
-
-
-_GGA_OF_QUALITY = {FixQuality.NONE: 0, FixQuality.SINGLE: 1, FixQuality.DGPS: 2,
-                   FixQuality.RTK_FIXED: 4, FixQuality.RTK_FLOAT: 5}
-_RMC_MODE_OF_QUALITY = {FixQuality.NONE: "N", FixQuality.SINGLE: "A", FixQuality.DGPS: "D",
-                        FixQuality.RTK_FIXED: "R", FixQuality.RTK_FLOAT: "F"}
-# GGA 3 (PPS) is a plain GNSS fix; 6 (estimated/dead reckoning), 7 (manual) and 8 (simulation)
-# are not GNSS fixes and must not be replayed as if they were.
-QUALITY_OF_GGA = {0: FixQuality.NONE, 1: FixQuality.SINGLE, 2: FixQuality.DGPS, 3: FixQuality.SINGLE,
-                  4: FixQuality.RTK_FIXED, 5: FixQuality.RTK_FLOAT, 6: FixQuality.NONE,
-                  7: FixQuality.NONE, 8: FixQuality.NONE}
-QUALITY_OF_RMC_MODE = {"A": FixQuality.SINGLE, "D": FixQuality.DGPS, "P": FixQuality.SINGLE,
-                       "R": FixQuality.RTK_FIXED, "F": FixQuality.RTK_FLOAT}
 # RTKLIB Q: 1 fix, 2 float, 3 SBAS, 4 DGPS, 5 single, 6 PPP (a corrected, non-RTK solution).
 QUALITY_OF_RTKLIB_Q = {1: FixQuality.RTK_FIXED, 2: FixQuality.RTK_FLOAT, 3: FixQuality.DGPS,
                        4: FixQuality.DGPS, 5: FixQuality.SINGLE, 6: FixQuality.DGPS}
-
-
-class TimeBase(enum.Enum):
-    UTC_TIME_OF_DAY = "utc_tod"
-    GPST_TIME_OF_DAY = "gpst_tod"
-    GPST_TIME_OF_WEEK = "gpst_tow"
-
-
-@dataclass(frozen=True)
-class GnssFix:
-    """One epoch of a GNSS solution.
-
-    ``t_s`` in the time base ``time_base`` (see the module docstring); ``lat_deg``/``lon_deg``
-    WGS84, ``height_m`` ellipsoidal (WGS84) height, or None when the source has none (an
-    RMC-only epoch); ``speed_mps`` and ``course_deg`` over ground; ``heading_deg`` the true
-    heading of a dual-antenna receiver or heading sensor (course and heading clockwise from
-    north, degrees); ``index`` the 0-based line (text) or byte offset (UBX) it came from.
-    """
-
-    t_s: float
-    lat_deg: float
-    lon_deg: float
-    height_m: float | None
-    quality: FixQuality
-    speed_mps: float | None = None
-    course_deg: float | None = None
-    heading_deg: float | None = None
-    index: int = 0
-    time_base: TimeBase = TimeBase.UTC_TIME_OF_DAY
 
 
 @dataclass
@@ -123,45 +64,6 @@ class ReadStats:
 
 
 # --- NMEA -------------------------------------------------------------------------------------
-
-def fix_from_sentences(sentences: Sequence[nmea.Sentence], index: int,
-                       day_offset_s: float = 0.0) -> GnssFix | None:
-    """Combine the sentences of one epoch. Position, height and quality from the first GGA
-    with a position, else from the first valid RMC (no height); speed and course from RMC,
-    else VTG; heading from HDT, else THS (unless its mode is V). None without a position or when
-    the quality maps to NONE."""
-    gga = next((s for s in sentences if isinstance(s, nmea.GGA) and s.lat_deg is not None
-                and s.quality > 0), None)
-    rmc = next((s for s in sentences if isinstance(s, nmea.RMC)), None)
-    vtg = next((s for s in sentences if isinstance(s, nmea.VTG)), None)
-    hdt = next((s for s in sentences if isinstance(s, nmea.HDT) and s.heading_deg is not None), None)
-    ths = next((s for s in sentences if isinstance(s, nmea.THS) and s.heading_deg is not None
-                and s.mode != "V"), None)
-    if gga is not None:
-        if gga.time_s is None:
-            return None
-        t, lat, lon = gga.time_s, gga.lat_deg, gga.lon_deg
-        height = None if gga.altitude_msl_m is None else gga.altitude_msl_m + (gga.geoid_sep_m or 0.0)
-        quality = QUALITY_OF_GGA[gga.quality]
-    elif rmc is not None and rmc.status == "A" and rmc.lat_deg is not None and rmc.lon_deg is not None \
-            and rmc.time_s is not None:
-        t, lat, lon, height = rmc.time_s, rmc.lat_deg, rmc.lon_deg, None
-        quality = QUALITY_OF_RMC_MODE.get(rmc.mode, FixQuality.NONE) if rmc.mode else FixQuality.SINGLE
-    else:
-        return None
-    if quality is FixQuality.NONE:  # estimated, manual or simulated: not a GNSS fix to replay
-        return None
-    assert lat is not None and lon is not None
-    speed = course = None
-    if rmc is not None and rmc.status == "A":
-        speed, course = rmc.speed_mps, rmc.course_deg
-    if vtg is not None:
-        speed = vtg.speed_mps if speed is None else speed
-        course = vtg.course_deg if course is None else course
-    heading = hdt.heading_deg if hdt is not None else (ths.heading_deg if ths is not None else None)
-    return GnssFix(t + day_offset_s, lat, lon, height, quality, speed, course, heading, index,
-                   TimeBase.UTC_TIME_OF_DAY)
-
 
 def _epoch_time(sentence: nmea.Sentence) -> float | None:
     return sentence.time_s if isinstance(sentence, (nmea.GGA, nmea.RMC)) else None

@@ -1,10 +1,13 @@
 """A process's end of each link: encode, send, count and record; receive, check, count, keep latest.
 
-The CAN end talks to any python-can bus through the DBC codec; the UDP end to a
-:class:`~transport.udp_link.UdpEndpoint` through the datagram codec. Both implement the loop's
-``InputReader`` (``poll``/``drain``, arrival ``counts`` per message), record every message they
-send in its decoded form, and count what they receive, what was bad (dropped) and what was not
-theirs, so the summary can say per link what was sent, received and dropped.
+:class:`LinkEnd` is what every link end shares: what the process loop calls (``poll``/``drain``,
+``end_of_frame``, ``pump``, arrival ``counts`` per message), the impairment of what it sends,
+``repeat`` copies per cycle, counting and recording what went on the wire, and the E2E states
+and freshness of what it receives. The CAN end talks to any python-can bus through the DBC
+codec; the UDP end to a :class:`~transport.udp_link.UdpEndpoint` through the datagram codec; the
+GNSS ends (``transport.gnss_link``) carry NMEA. Each counts what it receives, what was bad
+(dropped) and what was not theirs, so the summary can say per link what was sent, received and
+dropped.
 """
 from __future__ import annotations
 
@@ -14,7 +17,6 @@ from typing import Callable
 
 import can
 
-from rig.process_loop import InputReader
 from transport import udp_codec
 from transport.can_bus import open_can_bus
 from transport.impairment import LINK_MESSAGES, LINKS, ImpairmentSpec, LinkImpairment
@@ -97,7 +99,73 @@ class Freshness:
         return self.seen[name] and self.age[name] > periods * self.period[name]
 
 
-class CanLinkEnd(InputReader):
+class LinkEnd:
+    """The core every link end shares (see the module docstring).
+
+    A subclass sets ``consumes`` (the messages it receives) and calls :meth:`_init_receiving`,
+    implements ``poll(timeout)`` (at most one message) and ``_transmit(item, t_ns)`` (one item on
+    the wire), and names its E2E record topic in ``_e2e_topic(name)``.
+    """
+
+    counts: dict[str, int]                 # messages arrived, valid or not
+    impairments: Impairments = {}
+    _now_ns = 0
+
+    def _init_receiving(self, consumes, cycle_s: dict[str, float], modulo: int, max_delta: int) -> None:
+        self.consumes = set(consumes)
+        self.counts = {n: 0 for n in consumes}
+        self.valid = {n: 0 for n in consumes}
+        self.errors: Counter = Counter()
+        self.e2e = {n: E2EChecker(n, modulo=modulo, max_delta=max_delta) for n in consumes}
+        self.freshness = Freshness(cycle_s)
+
+    def poll(self, timeout: float) -> bool:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def drain(self) -> None:
+        while self.poll(0.0):
+            pass
+
+    def _transmit(self, item, t_ns: int) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _submit(self, link: str, item, t_ns: int) -> None:
+        """Send ``item`` now, or hand it to ``link``'s impairment, which releases it in ``pump``."""
+        imp = self.impairments.get(link)
+        if imp is None:
+            self._transmit(item, t_ns)
+        else:
+            imp.submit(item, t_ns / 1e9)
+            self.pump(t_ns)
+
+    def pump(self, t_ns: int) -> None:
+        """Put on the wire whatever the impairment releases by ``t_ns`` (called every frame)."""
+        for imp in self.impairments.values():
+            for item in imp.due(t_ns / 1e9):
+                self._transmit(item, t_ns)
+
+    def _e2e_topic(self, name: str) -> tuple[str, str]:  # pragma: no cover - interface
+        """(record topic, receiving node) of ``name``'s E2E state changes."""
+        raise NotImplementedError
+
+    def _e2e_event(self, name: str, state: E2EState, old: E2EState | None) -> None:
+        if old is not None:
+            topic, node = self._e2e_topic(name)
+            self._record(topic, self._now_ns, {"node": node, "message": name, "from": old.value, "to": state.value})
+
+    def end_of_frame(self, t_ns: int) -> None:
+        """After the frame's inputs are in: age every message; a period without one is NO_NEW_DATA."""
+        self._now_ns = t_ns
+        for name in self.freshness.tick():
+            self._e2e_event(name, *self.e2e[name].no_new_data())
+
+    def stats(self) -> dict:
+        return {"received": dict(self.valid), "dropped": dict(self.errors),
+                "impairment": impairment_stats(self.impairments),
+                "e2e": {n: c.summary() for n, c in self.e2e.items()}}
+
+
+class CanLinkEnd(LinkEnd):
     """One node (``"ECU"`` or ``"PLANT"`` in the DBC) on the vehicle CAN."""
 
     _now_ns = 0
@@ -108,24 +176,21 @@ class CanLinkEnd(InputReader):
         self.repeat = _check_repeat(repeat)
         self.sends = set(codec.messages_sent_by(node))
         self.impairments = _own(impairments, self.sends)
-        self.consumes = set(codec.messages_received_by(node))
-        self.counts = {name: 0 for name in self.consumes}   # frames arrived, valid or not
-        self.valid = {name: 0 for name in self.consumes}
+        consumes = codec.messages_received_by(node)
+        self._init_receiving(consumes, {n: codec.cycle_time_s(n) for n in consumes},
+                             modulo=16, max_delta=CAN_MAX_COUNTER_JUMP)
         self.latest: dict[str, dict] = {}                   # name -> decoded physical signals
         self.latest_counter: dict[str, int] = {}
-        self.errors: Counter = Counter()
         self.foreign = 0
         self._sent, self._record = sent, record
         self._id_to_name = {codec.frame_id(n): n for n in self.consumes}
-        self.e2e = {n: E2EChecker(n, modulo=16, max_delta=CAN_MAX_COUNTER_JUMP) for n in self.consumes}
         self.saturated: Counter = Counter()   # frames sent with a signal clamped to its DBC range
         self.unsendable: Counter = Counter()  # frames not sent: a non-finite signal
-        self.freshness = Freshness({n: codec.cycle_time_s(n) for n in self.consumes})
 
     @classmethod
     def open(cls, can_cfg, node: str, sent: dict[str, int], record: Recorder,
              impairments: Impairments | None = None, repeat: int = 1) -> "CanLinkEnd":
-        """Open the run's configured bus (a ``rig.run_config.CanConfig``) and say which it is in the log."""
+        """Open the run's configured bus (a ``runtime.run_config.CanConfig``) and say which it is in the log."""
         bus, desc = open_can_bus(can_cfg.interface, can_cfg.channel, host=can_cfg.host, port=can_cfg.port)
         log.info("CAN: %s", desc)
         return cls(bus, VehicleCanCodec(), node, sent, record, impairments, repeat)
@@ -157,12 +222,7 @@ class CanLinkEnd(InputReader):
             self.saturated[name] += 1
             if self.saturated[name] <= 3:
                 log.warning("%s sent saturated to its DBC range: %s", name, exc)
-        imp = self.impairments.get(MESSAGE_LINK[name])
-        if imp is None:
-            self._transmit((name, msg), t_ns)
-        else:
-            imp.submit((name, msg), t_ns / 1e9)
-            self.pump(t_ns)
+        self._submit(MESSAGE_LINK[name], (name, msg), t_ns)
 
     def _transmit(self, item: tuple[str, can.Message], t_ns: int) -> None:
         name, msg = item
@@ -170,12 +230,6 @@ class CanLinkEnd(InputReader):
         self.bus.send(msg)
         self._sent[name] = self._sent.get(name, 0) + 1
         self._record(f"/can/{name}", t_ns, self.codec.recorded_form(self.codec.decode(msg)))
-
-    def pump(self, t_ns: int) -> None:
-        """Put on the wire whatever the impairment releases by ``t_ns`` (called every frame)."""
-        for imp in self.impairments.values():
-            for item in imp.due(t_ns / 1e9):
-                self._transmit(item, t_ns)
 
     def poll(self, timeout: float) -> bool:
         msg = self.bus.recv(timeout)
@@ -203,38 +257,26 @@ class CanLinkEnd(InputReader):
             self.latest_counter[name] = frame.alive_counter
         return True
 
-    def _e2e_event(self, name: str, state: E2EState, old: E2EState | None) -> None:
-        if old is not None:
-            self._record(f"/e2e/can/{self.node.lower()}", self._now_ns,
-                         {"node": self.node, "message": name, "from": old.value, "to": state.value})
-
-    def end_of_frame(self, t_ns: int) -> None:
-        """After the frame's inputs are in: age every message; a period without one is NO_NEW_DATA."""
-        self._now_ns = t_ns
-        for name in self.freshness.tick():
-            self._e2e_event(name, *self.e2e[name].no_new_data())
+    def _e2e_topic(self, name: str) -> tuple[str, str]:
+        return f"/e2e/can/{self.node.lower()}", self.node
 
     def stats(self) -> dict:
-        return {"received": dict(self.valid), "dropped": dict(self.errors), "foreign": self.foreign,
-                "saturated": dict(self.saturated), "unsendable": dict(self.unsendable), "impairment": impairment_stats(self.impairments),
-                "e2e": {n: c.summary() for n, c in self.e2e.items()}}
+        return {**super().stats(), "foreign": self.foreign, "saturated": dict(self.saturated),
+                "unsendable": dict(self.unsendable)}
 
 
-class UdpLinkEnd(InputReader):
+class UdpLinkEnd(LinkEnd):
     """One process's UDP socket: sends one datagram type, receives another."""
 
     def __init__(self, endpoint: UdpEndpoint, sends: list[str], receives: list[str], sent: dict[str, int],
                  record: Recorder, impairments: Impairments | None = None, repeat: int = 1) -> None:
         self.endpoint = endpoint
         self.repeat = _check_repeat(repeat)
-        self.sends, self.consumes = set(sends), set(receives)
+        self.sends = set(sends)
         self.impairments = _own(impairments, self.sends)
-        self.counts = {name: 0 for name in receives}
-        self.valid = {name: 0 for name in receives}
-        self.e2e = {n: E2EChecker(n, modulo=2 ** 32, max_delta=UDP_MAX_SEQUENCE_JUMP) for n in receives}
-        self.freshness = Freshness({n: 1.0 / udp_codec.DATAGRAMS_BY_NAME[n].RATE_HZ for n in receives})
+        self._init_receiving(receives, {n: 1.0 / udp_codec.DATAGRAMS_BY_NAME[n].RATE_HZ for n in receives},
+                             modulo=2 ** 32, max_delta=UDP_MAX_SEQUENCE_JUMP)
         self.latest: dict[str, tuple[udp_codec.Header, object]] = {}
-        self.errors: Counter = Counter()
         self._seq: Counter = Counter()
         self._sent, self._record = sent, record
         self.on_message: Callable[[udp_codec.Header, object], None] | None = None
@@ -251,24 +293,13 @@ class UdpLinkEnd(InputReader):
         self._seq[msg.NAME] += 1
         item = (msg, udp_codec.encode(msg, seq, t_ns, valid),
                 {"sequence": seq, "sender_time_ns": t_ns, "valid": valid, **msg.recorded_form()})
-        imp = self.impairments.get(MESSAGE_LINK[msg.NAME])
-        if imp is None:
-            self._transmit(item, t_ns)
-        else:
-            imp.submit(item, t_ns / 1e9)
-            self.pump(t_ns)
+        self._submit(MESSAGE_LINK[msg.NAME], item, t_ns)
 
     def _transmit(self, item: tuple, t_ns: int) -> None:
         msg, datagram, recorded = item
         self.endpoint.send(datagram)
         self._sent[msg.NAME] = self._sent.get(msg.NAME, 0) + 1
         self._record(f"/udp/{msg.NAME}", t_ns, recorded)
-
-    def pump(self, t_ns: int) -> None:
-        """Put on the wire whatever the impairment releases by ``t_ns`` (called every frame)."""
-        for imp in self.impairments.values():
-            for item in imp.due(t_ns / 1e9):
-                self._transmit(item, t_ns)
 
     def poll(self, timeout: float) -> bool:
         data = self.endpoint.recv(timeout)
@@ -297,20 +328,9 @@ class UdpLinkEnd(InputReader):
             self.on_message(header, msg)
         return True
 
-    _now_ns = 0
-
-    def _e2e_event(self, name: str, state: E2EState, old: E2EState | None) -> None:
-        if old is not None:
-            receiver = udp_codec.DATAGRAMS_BY_NAME[name].RECEIVER
-            self._record(f"/e2e/udp/{receiver}", self._now_ns,
-                         {"node": receiver, "message": name, "from": old.value, "to": state.value})
-
-    def end_of_frame(self, t_ns: int) -> None:
-        self._now_ns = t_ns
-        for name in self.freshness.tick():
-            self._e2e_event(name, *self.e2e[name].no_new_data())
+    def _e2e_topic(self, name: str) -> tuple[str, str]:
+        receiver = udp_codec.DATAGRAMS_BY_NAME[name].RECEIVER
+        return f"/e2e/udp/{receiver}", receiver
 
     def stats(self) -> dict:
-        return {"received": dict(self.valid), "dropped": dict(self.errors),
-                "foreign": self.endpoint.stats.foreign_dropped, "impairment": impairment_stats(self.impairments),
-                "e2e": {n: c.summary() for n, c in self.e2e.items()}}
+        return {**super().stats(), "foreign": self.endpoint.stats.foreign_dropped}

@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Union
+from typing import Sequence, Union
 
-if TYPE_CHECKING:  # the fix type lives with the trace readers, which import this module
-    from transport.gnss_trace import GnssFix
+from transport.gnss_fix import QUALITY_OF_GGA, QUALITY_OF_RMC_MODE, FixQuality, GnssFix, TimeBase
+
 
 GNSS_TALKERS = frozenset({"GP", "GL", "GA", "GB", "BD", "GQ", "QZ", "GI", "GN"})
 HEADING_TALKERS = GNSS_TALKERS | {"HE", "IN"}
@@ -397,7 +397,6 @@ def epoch_datagram(fix: GnssFix, **options) -> bytes:
 def parse_epoch_datagram(payload: bytes) -> GnssFix:
     """Inverse of :func:`epoch_datagram`: the fix the datagram carries. Raises :class:`NmeaError`
     if any sentence is damaged or the datagram holds no position or more than one epoch."""
-    from transport.gnss_trace import fix_from_sentences  # import here: gnss_trace imports this module
 
     lines = [line for line in payload.split(b"\n") if line.strip(b"\r")]
     if not lines:
@@ -410,3 +409,42 @@ def parse_epoch_datagram(payload: bytes) -> GnssFix:
     if fix is None:
         raise NmeaError("fields", "datagram holds no position")
     return fix
+
+
+def fix_from_sentences(sentences: Sequence[Sentence], index: int,
+                       day_offset_s: float = 0.0) -> GnssFix | None:
+    """Combine the sentences of one epoch. Position, height and quality from the first GGA
+    with a position, else from the first valid RMC (no height); speed and course from RMC,
+    else VTG; heading from HDT, else THS (unless its mode is V). None without a position or when
+    the quality maps to NONE."""
+    gga = next((s for s in sentences if isinstance(s, GGA) and s.lat_deg is not None
+                and s.quality > 0), None)
+    rmc = next((s for s in sentences if isinstance(s, RMC)), None)
+    vtg = next((s for s in sentences if isinstance(s, VTG)), None)
+    hdt = next((s for s in sentences if isinstance(s, HDT) and s.heading_deg is not None), None)
+    ths = next((s for s in sentences if isinstance(s, THS) and s.heading_deg is not None
+                and s.mode != "V"), None)
+    if gga is not None:
+        if gga.time_s is None:
+            return None
+        t, lat, lon = gga.time_s, gga.lat_deg, gga.lon_deg
+        height = None if gga.altitude_msl_m is None else gga.altitude_msl_m + (gga.geoid_sep_m or 0.0)
+        quality = QUALITY_OF_GGA[gga.quality]
+    elif rmc is not None and rmc.status == "A" and rmc.lat_deg is not None and rmc.lon_deg is not None \
+            and rmc.time_s is not None:
+        t, lat, lon, height = rmc.time_s, rmc.lat_deg, rmc.lon_deg, None
+        quality = QUALITY_OF_RMC_MODE.get(rmc.mode, FixQuality.NONE) if rmc.mode else FixQuality.SINGLE
+    else:
+        return None
+    if quality is FixQuality.NONE:  # estimated, manual or simulated: not a GNSS fix to replay
+        return None
+    assert lat is not None and lon is not None
+    speed = course = None
+    if rmc is not None and rmc.status == "A":
+        speed, course = rmc.speed_mps, rmc.course_deg
+    if vtg is not None:
+        speed = vtg.speed_mps if speed is None else speed
+        course = vtg.course_deg if course is None else course
+    heading = hdt.heading_deg if hdt is not None else (ths.heading_deg if ths is not None else None)
+    return GnssFix(t + day_offset_s, lat, lon, height, quality, speed, course, heading, index,
+                   TimeBase.UTC_TIME_OF_DAY)

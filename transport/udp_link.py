@@ -11,7 +11,7 @@ import ipaddress
 import socket
 from dataclasses import dataclass
 
-from rig.errors import RigInitializationError
+from runtime.errors import RigInitializationError
 
 
 def is_loopback(host: str) -> bool:

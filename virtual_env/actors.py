@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from rig.scenario import ActorSpec
+from runtime.scenario import ActorSpec
 
 
 class Polyline:

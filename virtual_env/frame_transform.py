@@ -38,15 +38,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pymap3d
 
+from runtime.angles import wrap_angle
+
 if TYPE_CHECKING:
-    from transport.gnss_trace import GnssFix
+    from transport.gnss_fix import GnssFix
 
 _ELLIPSOID = pymap3d.Ellipsoid.from_name("wgs84")
-
-
-def wrap_angle(a):
-    """Wrap to [-pi, pi)."""
-    return _scalar((np.asarray(a, dtype=float) + math.pi) % (2.0 * math.pi) - math.pi)
 
 
 def heading_to_yaw(heading_rad):
@@ -217,3 +214,9 @@ def extrapolate(fix: GnssFix, speed_mps: float, heading_rad: float, age_s: float
     lat, lon, _ = enu_to_geodetic(d * math.sin(heading_rad), d * math.cos(heading_rad), 0.0,
                                   fix.lat_deg, fix.lon_deg, h)
     return replace(fix, t_s=fix.t_s + age_s, lat_deg=float(lat), lon_deg=float(lon))
+
+
+def transform_from_options(vve: dict) -> FrameTransform:
+    t = vve["transform"]
+    return FrameTransform(t["datum_lat_deg"], t["datum_lon_deg"], t["datum_h_m"], t["rotation_rad"],
+                          t["offset_x_m"], t["offset_y_m"], tuple(t["lever_arm_m"]))

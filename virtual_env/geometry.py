@@ -41,7 +41,6 @@ import numpy as np
 
 __all__ = [
     "Footprint",
-    "wrap_angle",
     "point_segment_distance",
     "footprints_intersect",
     "footprint_distance_m",
@@ -54,7 +53,6 @@ __all__ = [
     "time_to_collision_many_s",
 ]
 
-_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,21 +99,6 @@ class Footprint:
     def as_array(self) -> np.ndarray:
         """``[x_m, y_m, yaw_rad, length_m, width_m]``, shape (5,)."""
         return np.array([self.x_m, self.y_m, self.yaw_rad, self.length_m, self.width_m])
-
-
-def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi). Accepts a float (returns a float) or an array (returns an array)."""
-    if isinstance(a, (int, float)):
-        w = math.fmod(a + math.pi, _TWO_PI)
-        if w < 0.0:
-            w += _TWO_PI
-        w -= math.pi
-        # fmod can round up to exactly +pi for inputs just below an odd multiple of pi.
-        return -math.pi if w >= math.pi else w
-    arr = np.asarray(a, dtype=float)
-    w = np.mod(arr + math.pi, _TWO_PI) - math.pi
-    w = np.where(w >= math.pi, -math.pi, w)
-    return w if w.ndim else float(w)
 
 
 def point_segment_distance(p, a, b):

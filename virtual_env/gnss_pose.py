@@ -18,8 +18,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from transport.gnss_trace import FixQuality, GnssFix
-from virtual_env.frame_transform import FrameTransform, select_heading, wrap_angle
+from transport.gnss_fix import FixQuality, GnssFix
+from runtime.angles import wrap_angle
+from virtual_env.frame_transform import FrameTransform, select_heading, transform_from_options
 
 SECONDS_PER_DAY = 86_400.0
 MAX_EXTRAPOLATION_S = 2.0  # beyond this a fix is too old to carry forward: the pose is held
@@ -59,6 +60,12 @@ class GnssPoseTracker:
         self._prev_fix: GnssFix | None = None
         self.fix_pose: VirtualPose | None = None  # the pose at the latest fix, not carried forward
         self.heading_sources: dict[str, int] = {}
+
+    @classmethod
+    def from_options(cls, vve: dict) -> "GnssPoseTracker":
+        """The tracker of a run, from its config's ``options["vve"]`` (the one transform every
+        process uses, the run's UTC start and start heading)."""
+        return cls(transform_from_options(vve), vve["utc_tod_at_start_s"], vve["start_heading_rad"])
 
     def now_tod_s(self, t_run_s: float) -> float:
         return (self.utc_tod_at_start_s + t_run_s) % SECONDS_PER_DAY

@@ -9,11 +9,13 @@ from __future__ import annotations
 import logging
 import sys
 
-from rig.process_loop import RigProcess, process_main
-from rig.run_config import RunConfig
+from runtime.process_loop import RigProcess, process_main
+from runtime.run_config import RunConfig
 from transport import udp_codec
-from transport.links import UdpLinkEnd
+from transport.gnss_link import open_gnss_receiver
+from transport.links import UdpLinkEnd, build_impairments
 from transport.udp_link import UdpEndpoint
+from virtual_env.gnss_pose import GnssPoseTracker
 from virtual_env.world import EgoPose, World
 
 log = logging.getLogger("world")
@@ -29,12 +31,12 @@ class WorldProcess(RigProcess):
         self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("world"), cfg.udp_address("ecu")),
                               sends=[udp_codec.ObjectList.NAME], receives=[udp_codec.EgoState.NAME],
                               sent=self.sent, record=self.record,
-                              impairments=self.impairments())
+                              impairments=build_impairments(cfg.options.get("impairment", {}), self.name, cfg.seed))
         self.readers = [self.udp]
         self.gnss = None
         if "vve" in cfg.options:  # the ego is the real car: its pose comes from its GNSS fixes
-            from rig.vve import open_gnss_input
-            self.gnss, self.tracker = open_gnss_input(cfg, "world")
+            self.gnss = open_gnss_receiver(cfg, "world")
+            self.tracker = GnssPoseTracker.from_options(cfg.options["vve"])
             self.readers.append(self.gnss)
         self.list_id = 0
         self.ego_stale = False

@@ -33,7 +33,8 @@ from typing import Sequence
 
 import numpy as np
 
-from virtual_env.geometry import Footprint, footprints_as_array, wrap_angle
+from runtime.angles import wrap_angle
+from virtual_env.geometry import Footprint, footprints_as_array
 
 __all__ = ["Detection", "VirtualSensor"]
 

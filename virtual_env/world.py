@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rig.scenario import Scenario
+from runtime.scenario import Scenario
 from virtual_env.actors import Polyline, ScriptedActor, make_actor
 from virtual_env.geometry import Footprint, footprints_intersect
 from virtual_env.metrics import DiscZone, RunMetrics

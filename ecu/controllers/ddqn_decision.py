@@ -3,7 +3,7 @@
 The trained agent of the lane-change task (``ecu/learning/lane_change.py``, trained with
 ``rig train lane3``) runs here on the rig's own inputs: the ego state from the plant's CAN frames
 and the world's object list. Each decision builds the task's 5 x 5 observation with the same
-function (``ecu.learning.observation.kinematics_observation``, road frame from the route's first
+function (``ecu.observation.kinematics_observation``, road frame from the route's first
 segment, the same scales), asks the exported policy for its greedy action in numpy (``NumpyPolicy``:
 microseconds, no torch in the ECU loop) and turns idle / left / right into the target lane, i.e.
 ``Decision(route speed, lane index * lane width)``. The safety slot below filters every command
@@ -32,6 +32,8 @@ import numpy as np
 
 from ecu.controllers import check_finite_fields, params_from_dict
 from ecu.interfaces import Decision, EgoState, Route, TrackedObject
+from ecu.observation import crosswalk_span_m, kinematics_observation, road_frame
+from ecu.policy import NumpyPolicy
 
 POLICY_DIR = Path(__file__).resolve().parents[1] / "policies"
 IDLE, LEFT, RIGHT = 0, 1, 2  # the lane-change task's actions (ecu/learning/lane_change.py)
@@ -41,7 +43,6 @@ ACTION_NAMES = ("idle", "left", "right")
 def load_policy(value: str, owner: str, task: str):
     """The ``NumpyPolicy`` named by a params ``policy`` value: a file (an exported policy.npz) or
     the name of a shipped one (``ecu/policies/NAME/policy.npz``, e.g. "lane2")."""
-    from ecu.learning.agents import NumpyPolicy
     path = Path(value)
     if not path.is_file() and (POLICY_DIR / value / "policy.npz").is_file():
         path = POLICY_DIR / value / "policy.npz"
@@ -89,8 +90,7 @@ def next_target_lane(target_lane: int, lateral_m: float, action: int, n_lanes: i
 
 def route_frame(route: Route):
     """The road frame of a straight route (origin its first waypoint, x along its first segment),
-    as ``ecu.learning.observation.road_frame`` gives it: ((ox, oy), cos, sin)."""
-    from ecu.learning.observation import road_frame
+    as ``ecu.observation.road_frame`` gives it: ((ox, oy), cos, sin)."""
     pts = np.asarray(route.waypoints_m, dtype=float)
     return road_frame((pts[0, 0], pts[0, 1]), math.atan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0]))
 
@@ -133,7 +133,6 @@ class DdqnLaneChangeDecision:
         self.lane_changes = 0
 
     def observation(self, ego: EgoState, objects: Sequence[TrackedObject], route: Route) -> np.ndarray:
-        from ecu.learning.observation import kinematics_observation
         p = self.params
         frame = route_frame(route)
         (ox, oy), c, s = frame
@@ -226,7 +225,6 @@ class DdqnCrosswalkDecision:
         self._last = None
 
     def observation(self, ego: EgoState, objects: Sequence[TrackedObject], route: Route) -> np.ndarray:
-        from ecu.learning.observation import crosswalk_span_m, kinematics_observation
         p = self.params
         frame = route_frame(route)
         (ox, oy), c, s = frame

@@ -167,7 +167,7 @@ from ecu.controllers import check_finite_fields, params_from_dict
 from ecu.controllers.hocbf_filter import circle_cover, object_circle_covers, select_nearest_objects
 from ecu.interfaces import EgoState, MotionCommand, TrackedObject
 from plant import vehicle_model as vm
-from plant.fmu_build import cache_dir
+from runtime.native_build import cache_dir
 from plant.vehicle_params import VehicleParams
 
 _STATUS_NO_QP = 0.0

@@ -97,15 +97,11 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.signal import cont2discrete, tf2ss
 
+from runtime.angles import wrap_angle
 from ecu.controllers import check_finite_fields, params_from_dict
 from ecu.design import pid_parameter_space as design
 from ecu.interfaces import EgoState, Route
 from ecu.path import ReferencePath
-
-
-def wrap_angle(a: float) -> float:
-    """Angle wrapped to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 # ---------------------------------------------------------------------------------------------

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.native_build import CFLAGS, NativeBuildError, build_once, cache_dir, compile_shared_library, compiler_version
+
 log = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("qp2d.c")
@@ -100,11 +102,9 @@ class CompiledQpError(RuntimeError):
 
 @functools.lru_cache(maxsize=None)
 def _library() -> ctypes.CDLL:
-    from plant.fmu_build import _CFLAGS, FmuBuildError, _compiler_version, build_once, cache_dir, compile_shared_library
-
     try:
         h = hashlib.sha256(b"vve-rig qp2d\n" + _SOURCE.read_bytes())
-        h.update(f"{_compiler_version()}\n{' '.join(_CFLAGS)}\n".encode())
+        h.update(f"{compiler_version()}\n{' '.join(CFLAGS)}\n".encode())
 
         def build(target: Path) -> None:
             with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
@@ -114,7 +114,7 @@ def _library() -> ctypes.CDLL:
 
         path = build_once(cache_dir("qp2d") / h.hexdigest() / _LIB, build)
         lib = ctypes.CDLL(str(path))
-    except (FmuBuildError, OSError) as exc:
+    except (NativeBuildError, OSError) as exc:
         raise CompiledQpError(f"qp2d.c: {exc}") from exc
     vp, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
     lib.qp2d_project.argtypes = [i, vp, vp, vp, d, vp]

@@ -37,6 +37,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from runtime.angles import wrap_angle
 from ecu.path.reference_path import clean_waypoints, closest_on_segments
 from ecu.controllers import check_finite_fields, params_from_dict
 from ecu.interfaces import EgoState, Route
@@ -65,11 +66,6 @@ class PurePursuitParams:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any] | None) -> "PurePursuitParams":
         return params_from_dict(cls, values)
-
-
-def wrap_angle(a: float) -> float:
-    """Angle wrapped to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class _Polyline:

@@ -32,7 +32,7 @@ standing obstacle to the filter; ``crosswalk_guard=False`` leaves it out, and so
 ``Decision(route speed, stop=True)``, which the low level carries out as a target speed of 0
 (speed_pi: from 15 m/s to a standstill in about 12 s and 50 m).
 
-Observation ``Box(-1, 1, (5, 5), float32)`` (``ecu.learning.observation``): rows ego and the
+Observation ``Box(-1, 1, (5, 5), float32)`` (``ecu.observation``): rows ego and the
 nearest 4 road users within ``observation_range_m`` (here: the 2 pedestrians; rows 3-4 zero),
 [presence, x, y, vx, vy] in the road frame, relative to the ego; scales X =
 ``observation_range_m`` (100 m), Y = ``lateral_scale_m`` (20 m), V = ``speed_scale_mps``
@@ -89,7 +89,7 @@ from ecu.controllers.ddqn_decision import GO, STOP  # the ECU slot's actions
 from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, Route
 from ecu.learning.low_level import EGO_LENGTH_M, Actors, LowLevel
-from ecu.learning.observation import crosswalk_span_m, kinematics_observation, road_frame
+from ecu.observation import crosswalk_span_m, kinematics_observation, road_frame
 from virtual_env.geometry import Footprint
 
 DECISION_TICKS = 20
@@ -141,7 +141,7 @@ class CrosswalkBrakeEnv(gym.Env):
     metadata = {"render_modes": [], "render_fps": 5}
 
     def __init__(self, **config: Any) -> None:
-        from rig.scenario import load_scenario
+        from runtime.scenario import load_scenario
 
         self.config = c = params_from_dict(CrosswalkConfig, config)
         sc = load_scenario(c.scenario)

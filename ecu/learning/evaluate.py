@@ -1,7 +1,7 @@
 """``rig eval TASK``: a trained policy's success rate and collisions over held-out seeds.
 
 Episode ``i`` starts from ``env.reset(seed=seed0 + i)`` (default ``seed0`` = 10 000, far from the
-training seeds) and runs the greedy policy (:class:`~ecu.learning.agents.NumpyPolicy`) until the
+training seeds) and runs the greedy policy (:class:`~ecu.policy.NumpyPolicy`) until the
 episode terminates or is truncated. ``success`` and ``collision`` are read from the final ``info``.
 With ``cbf=False`` the environment is made as ``gymnasium.make(id, cbf=False)`` (the keyword is
 :data:`CBF_KEYWORD`, or ``EvalOptions.layer_keyword``): the policy acts
@@ -17,6 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ecu.learning.model_card import write_model_card
+from ecu.learning.tasks import check_spaces, make_env, resolve_task
 
 
 # The environments' keyword that switches the CBF-QP layer beneath the policy off (``make(id, cbf=False)``).
@@ -49,7 +52,6 @@ class EvalOptions:
 def evaluate(opts: EvalOptions) -> dict[str, Any]:
     """Run the episodes; write and return the results (``summary``, per-episode rows, inference time)."""
     from ecu.learning.agents import NumpyPolicy, inference_times
-    from ecu.learning.train import check_spaces, make_env, resolve_task, write_model_card
 
     weights = Path(opts.weights)
     policy = NumpyPolicy.load(weights)
@@ -137,21 +139,4 @@ def summarize(rows: list[dict[str, Any]], layer: str) -> dict[str, Any]:
     }
 
 
-def format_table(summaries: list[dict[str, Any]]) -> str:
-    """One row per summary (e.g. with and without the CBF layer)."""
-    head = f"{'layer':<8} {'episodes':>8} {'success':>9} {'collisions':>10} {'mean reward':>12} {'mean steps':>10}"
-    lines = [head, "-" * len(head)]
-    for s in summaries:
-        rate = "-" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"
-        coll = "-" if s["collisions"] is None else str(s["collisions"])
-        layer = {"cbf": "CBF on", "no_cbf": "CBF off"}.get(s["layer"], s["layer"])
-        lines.append(f"{layer:<8} {s['episodes']:>8d} {rate:>9} {coll:>10} {s['mean_reward']:>12.2f} "
-                     f"{s['mean_steps']:>10.1f}")
-        cw = s.get("crosswalk")
-        if cw:
-            lines.append(f"{'':<8} crosswalk occupied in {cw['occupied_episodes']} episodes: stopped before it in "
-                         f"{cw['stopped_before_in']} ({'every one' if cw['holds'] else 'NOT every one'})")
-    return "\n".join(lines)
-
-
-__all__ = ["CBF_KEYWORD", "EvalOptions", "evaluate", "summarize", "format_table"]
+__all__ = ["CBF_KEYWORD", "EvalOptions", "evaluate", "summarize"]

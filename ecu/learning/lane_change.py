@@ -31,7 +31,7 @@ of closing speed ahead or behind). Without it the agent's one collision in 200 e
 episodes (and the next version's) was a cut-in just ahead of a slower car in the next lane, which
 the CBF-QP could only answer by braking in front of it.
 
-Observation ``Box(-1, 1, (5, 5), float32)`` (``ecu.learning.observation``): rows ego and the 4
+Observation ``Box(-1, 1, (5, 5), float32)`` (``ecu.observation``): rows ego and the 4
 nearest vehicles within ``observation_range_m``, columns [presence, x, y, vx, vy] in the road
 frame, objects relative to the ego; scales X = ``observation_range_m`` (100 m),
 Y = n_lanes W (the road's width), V = ``speed_scale_mps`` (30 m/s). Ego row: [1, share of the way
@@ -76,7 +76,7 @@ from ecu.controllers import check_finite_fields, params_from_dict
 from ecu.controllers.ddqn_decision import ACTION_NAMES, IDLE, LEFT, RIGHT, gap_is_free, next_target_lane  # noqa: F401
 from ecu.interfaces import Decision, Route
 from ecu.learning.low_level import Actors, LowLevel
-from ecu.learning.observation import kinematics_observation, road_frame
+from ecu.observation import kinematics_observation, road_frame
 
 DECISION_TICKS = 20  # 5 Hz decisions over the 100 Hz low level
 VEHICLE_LENGTH_M, VEHICLE_WIDTH_M = 4.5, 1.8

@@ -58,7 +58,7 @@ from plant.vehicle_params import VehicleParams
 from virtual_env.geometry import Footprint, footprint_distance_many_m, footprints_intersect
 
 SAFE_BRAKE_MPS2 = -6.0  # ecu.main's replacement for a non-finite command
-EGO_LENGTH_M = 4.8      # the rig's ego footprint (rig.scenario defaults)
+EGO_LENGTH_M = 4.8      # the rig's ego footprint (runtime.scenario defaults)
 EGO_WIDTH_M = 1.9
 
 _YX, _YY, _YPSI = Y["x_m"], Y["y_m"], Y["yaw_rad"]

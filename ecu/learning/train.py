@@ -20,7 +20,6 @@ with deterministic kernels.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import platform
 import sys
@@ -32,52 +31,14 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-# Short names for the rig's tasks; any other gymnasium id is used as it is.
-TASKS: dict[str, str] = {
-    "grid": "vve-rig/UnicycleGrid-v0",
-    "lane2": "vve-rig/LaneChange2-v0",
-    "lane3": "vve-rig/LaneChange3-v0",
-    "crosswalk": "vve-rig/CrosswalkBrake-v0",
-    "cartpole": "CartPole-v1",
-}
+from ecu.learning.evaluate import EvalOptions, evaluate
+from ecu.learning.model_card import write_model_card
+from ecu.learning.tasks import check_spaces, make_env, resolve_task
 
 CURVES = {"reward": "reward.png", "episode_steps": "episode_steps.png", "loss": "loss.png", "mean_q": "mean_q.png"}
 EPISODE_FIELDS = ["episode", "end_step", "reward", "steps", "loss_mean", "mean_q", "epsilon", "success",
                   "collision", "terminated", "truncated"]
 LEARNING_FIELDS = ["learn_step", "env_step", "loss_mean", "loss_min", "loss_max", "mean_q", "epsilon"]
-
-
-def resolve_task(task: str) -> str:
-    """The gymnasium id of ``task`` (an alias of :data:`TASKS` or an id)."""
-    return TASKS.get(task, task)
-
-
-def make_env(task: str, **kwargs: Any):
-    """``gymnasium.make`` of the task, after the rig's environments are registered.
-
-    ``ValueError`` names the task when the id is unknown or the environment refuses a keyword.
-    """
-    import gymnasium as gym   # the vve-rig/ ids are registered by ecu.learning, imported with this module
-    env_id = resolve_task(task)
-    try:
-        return gym.make(env_id, **kwargs)
-    except gym.error.Error as exc:
-        raise ValueError(f"task {task!r} ({env_id}): {exc}; aliases: "
-                         + ", ".join(f"{k} = {v}" for k, v in TASKS.items())) from exc
-    except TypeError as exc:
-        raise ValueError(f"task {task!r} ({env_id}) does not take {sorted(kwargs)}: {exc}") from exc
-
-
-def check_spaces(env) -> tuple[tuple[int, ...], int]:
-    """(observation shape, number of actions); ``ValueError`` unless Box observations and Discrete actions."""
-    from gymnasium import spaces
-    if not isinstance(env.observation_space, spaces.Box):
-        raise ValueError(f"{env.spec.id if env.spec else env}: DQN needs Box observations, "
-                         f"got {env.observation_space}")
-    if not isinstance(env.action_space, spaces.Discrete) or env.action_space.start != 0:
-        raise ValueError(f"{env.spec.id if env.spec else env}: DQN needs Discrete actions from 0, "
-                         f"got {env.action_space}")
-    return tuple(int(s) for s in env.observation_space.shape), int(env.action_space.n)
 
 
 @dataclass(frozen=True)
@@ -255,7 +216,6 @@ def train(opts: TrainOptions) -> TrainResult:
         plot_curves(episodes, out, title=f"{opts.task} {opts.preset} seed {opts.seed}")
         card["curves"] = dict(CURVES)
     if opts.eval_episodes:
-        from ecu.learning.evaluate import EvalOptions, evaluate
         res = evaluate(EvalOptions(task=opts.task, weights=weights, episodes=opts.eval_episodes,
                                    seed0=opts.eval_seed0, out=out / "eval_cbf.json", progress=False))
         card["evaluation"] = {res["layer"]: res["summary"]}
@@ -368,56 +328,4 @@ def plot_curves(episodes: list[dict], out: Path, title: str = "") -> dict[str, s
     return dict(CURVES)
 
 
-def write_model_card(out: Path, card: dict) -> None:
-    """``model_card.json`` and its Markdown rendering ``model_card.md`` in ``out``."""
-    (out / "model_card.json").write_text(json.dumps(card, indent=2) + "\n")
-    (out / "model_card.md").write_text(render_model_card(card))
-
-
-def _or_dash(value) -> str:
-    return "-" if value is None else str(value)
-
-
-def render_model_card(card: dict) -> str:
-    tr = card["training"]
-    last = tr["last_100_episodes"]
-    lines = [f"# Model card: {card['preset'].upper()} on {card['task']} (`{card['env_id']}`), seed {card['seed']}", "",
-             f"Weights: `{card['weights']}` ({card['weights_bytes']} bytes; "
-             f"observation {card['observation_shape']}, {card['n_actions']} actions). "
-             "Load with `ecu.learning.agents.NumpyPolicy.load(path)`; `act(obs) -> int`.", "",
-             f"Reproduce: `{card['command']}`", "", "## Settings", "", "| setting | value |", "|---|---|"]
-    lines += [f"| {k} | {v} |" for k, v in card["settings"].items()]
-    if card.get("env_kwargs"):
-        lines += ["", "Training environment: `gymnasium.make(" + repr(card["env_id"]) + ", "
-                  + ", ".join(f"{k}={v!r}" for k, v in card["env_kwargs"].items())
-                  + ")`; evaluated with the task's defaults."]
-    lines += ["", "## Training", "",
-              f"- steps: {tr['steps']}, episodes: {tr['episodes']}, learning steps: {tr['learning_steps']}",
-              f"- CPU time: {tr['cpu_time_s']} s (time.process_time), wall time: {tr['wall_time_s']} s, "
-              f"{tr['steps_per_s']} steps/s",
-              f"- last 100 episodes: mean reward {last['mean_reward']}, mean steps {last['mean_steps']}, "
-              f"success rate {_or_dash(last['success_rate'])}, collision rate {_or_dash(last['collision_rate'])}",
-              f"- logs: `{card['logs']['episodes']}` (per episode), `{card['logs']['learning']}` (per learning steps)",
-              ""]
-    for key, name in card.get("curves", {}).items():
-        lines.append(f"![{key}]({name})")
-    inf = card.get("inference")
-    if inf:
-        lines += ["", "## Inference time per decision (one observation, one CPU thread)", "",
-                  "| runtime | median [us] | p99 [us] |", "|---|---|---|",
-                  f"| numpy | {inf['numpy']['median_us']} | {inf['numpy']['p99_us']} |",
-                  f"| torch | {inf['torch']['median_us']} | {inf['torch']['p99_us']} |", "",
-                  f"{inf['decisions']} decisions each; torch / numpy (median): {inf['torch_over_numpy_median']}"]
-    lines += ["", "## Evaluation", ""]
-    if card.get("evaluation"):
-        from ecu.learning.evaluate import format_table
-        lines += ["```", format_table(list(card["evaluation"].values())), "```"]
-    else:
-        lines.append(f"Not run yet: `rig eval {card['task']} --weights {card['weights']} --update-card` "
-                     "(and again with `--no-cbf`).")
-    lines += ["", f"Versions: {card['versions']}; created {card['created']}.", ""]
-    return "\n".join(lines)
-
-
-__all__ = ["TASKS", "resolve_task", "make_env", "check_spaces", "TrainOptions", "TrainResult", "train",
-           "plot_curves", "write_model_card", "render_model_card"]
+__all__ = ["TrainOptions", "TrainResult", "train", "plot_curves"]

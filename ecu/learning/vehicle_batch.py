@@ -40,7 +40,7 @@ import numpy as np
 
 from plant import vehicle_model as vm
 # the FMU's compiler and flags, so that this library computes bit for bit what the FMU computes
-from plant.fmu_build import _CFLAGS, FmuBuildError, _compiler_version, compile_shared_library
+from runtime.native_build import CFLAGS, NativeBuildError, build_once, cache_dir, compile_shared_library, compiler_version
 from plant.vehicle_params import VehicleParams
 
 log = logging.getLogger(__name__)
@@ -109,7 +109,7 @@ def build_key() -> str:
     h = hashlib.sha256(b"vve-rig vehicle batch library\n")
     for path in (plant_dir / "vehicle_model.py", plant_dir / "vehicle_params.py", Path(__file__).resolve()):
         h.update(path.name.encode() + b"\n" + path.read_bytes())
-    h.update(f"casadi {casadi.__version__}\n{_compiler_version()}\n{' '.join(_CFLAGS)}\n".encode())
+    h.update(f"casadi {casadi.__version__}\n{compiler_version()}\n{' '.join(CFLAGS)}\n".encode())
     return h.hexdigest()
 
 
@@ -127,7 +127,7 @@ def _build(target: Path) -> None:
         try:
             lib = compile_shared_library(work, ["vb_wrapper.c", f"{_GEN}.c"], _LIB, "the vehicle batch library",
                                          defines)
-        except FmuBuildError as exc:
+        except NativeBuildError as exc:
             raise VehicleModelError(str(exc)) from exc
         os.replace(lib, target)
 
@@ -137,9 +137,8 @@ def ensure_library() -> Path:
     """Path of the compiled batch library, building it on first use of this key."""
     try:
         key = build_key()
-    except FmuBuildError as exc:
+    except NativeBuildError as exc:
         raise VehicleModelError(str(exc)) from exc
-    from plant.fmu_build import build_once, cache_dir
     return build_once(cache_dir("vehicle_batch") / key / _LIB, _build)
 
 

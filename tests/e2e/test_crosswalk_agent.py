@@ -8,7 +8,7 @@ import json
 import pytest
 
 from ecu.controllers.ddqn_decision import POLICY_DIR
-from rig.recorder import recover_messages
+from recorder.recovery import recover_messages
 
 pytestmark = pytest.mark.e2e
 

@@ -11,7 +11,7 @@ import pytest
 from ecu.controllers import make_controller
 from ecu.controllers.ddqn_decision import POLICY_DIR
 from ecu.interfaces import EgoState, Route, TrackedObject
-from rig.recorder import recover_messages
+from recorder.recovery import recover_messages
 
 pytestmark = pytest.mark.e2e
 

@@ -5,7 +5,7 @@ import subprocess
 
 import pytest
 
-from rig.scenario import SCENARIO_DIR
+from runtime.scenario import SCENARIO_DIR
 
 pytestmark = pytest.mark.e2e
 

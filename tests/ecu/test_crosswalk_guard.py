@@ -9,7 +9,7 @@ import pytest
 
 from ecu.crosswalk_guard import GUARD_KIND, CrosswalkGuard
 from ecu.interfaces import EgoState, TrackedObject
-from rig.scenario import load_scenario
+from runtime.scenario import load_scenario
 
 NORTH = math.pi / 2
 

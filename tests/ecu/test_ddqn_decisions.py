@@ -11,7 +11,7 @@ import pytest
 from ecu.controllers import make_controller
 from ecu.controllers.ddqn_decision import STOP
 from ecu.interfaces import EgoState, Route, TrackedObject
-from rig.scenario import load_scenario
+from runtime.scenario import load_scenario
 
 
 def _slot_params(sc):

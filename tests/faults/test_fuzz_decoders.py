@@ -11,8 +11,8 @@ import tomllib
 import can
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from rig.errors import ScenarioError
-from rig.scenario import SCENARIO_DIR, _Loader
+from runtime.errors import ScenarioError
+from runtime.scenario import SCENARIO_DIR, _Loader
 from transport import udp_codec
 from transport.can_codec import FrameError, VehicleCanCodec
 from transport.links import CanLinkEnd

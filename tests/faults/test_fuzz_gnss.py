@@ -14,8 +14,8 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from transport import nmea
-from transport.gnss_trace import (FixQuality, GnssFix, ReadStats, parse_nmea_lines, parse_ubx_bytes,
-                                  read_rtklib_pos, ubx_checksum)
+from transport.gnss_fix import FixQuality, GnssFix
+from transport.gnss_trace import ReadStats, parse_nmea_lines, parse_ubx_bytes, read_rtklib_pos, ubx_checksum
 
 EXAMPLES = int(os.environ.get("RIG_FUZZ_EXAMPLES", "400"))
 DATA = Path(__file__).resolve().parents[1] / "gnss" / "data"

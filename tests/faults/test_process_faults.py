@@ -68,7 +68,7 @@ def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_
     out = tmp_path / f"recorder_killed_{mode}"
     p = rig.start(out, "--scenario", "fars145", *(["--realtime"] if mode == "realtime" else []))
     rig.wait_running(p, out, min_bytes=400_000)
-    os.kill(_pid_of(out, "rig.recorder"), signal.SIGKILL)
+    os.kill(_pid_of(out, "recorder.main"), signal.SIGKILL)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 2
     s = json.loads((out / "summary.json").read_text())
@@ -76,7 +76,7 @@ def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_
     assert rig.processes_of(out) == []
     with open(out / "run.mcap", "rb") as f, pytest.raises(Exception):
         make_reader(f).get_summary().statistics  # no summary section: the file was never finished
-    from rig.recorder import recover_messages, records_written
+    from recorder.recovery import recover_messages, records_written
     recovered, complete = recover_messages(out / "run.mcap")
     assert not complete
     written = records_written(out)

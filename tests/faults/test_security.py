@@ -41,7 +41,7 @@ def test_sockets_refuse_to_leave_loopback_unless_told():
 
 
 def test_a_port_in_use_is_a_clear_error():
-    from rig.errors import RigInitializationError
+    from runtime.errors import RigInitializationError
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

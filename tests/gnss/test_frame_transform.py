@@ -5,10 +5,12 @@ import math
 from pathlib import Path
 
 import numpy as np
+
+from runtime.angles import wrap_angle
 import pytest
 
 from transport import gnss_trace as gt
-from transport.gnss_trace import FixQuality, GnssFix
+from transport.gnss_fix import FixQuality, GnssFix
 from virtual_env import frame_transform as ft
 
 DATA = Path(__file__).parent / "data"
@@ -117,7 +119,7 @@ def test_car_drive_geometry_is_preserved_by_the_rigid_transform():
     chords_enu = np.hypot(e[idx[:, 0]] - e[idx[:, 1]], n[idx[:, 0]] - n[idx[:, 1]])
     chords_map = np.hypot(x[idx[:, 0]] - x[idx[:, 1]], y[idx[:, 0]] - y[idx[:, 1]])
     assert np.allclose(chords_map, chords_enu, rtol=1e-9, atol=1e-9)
-    assert np.allclose(yaw, ft.wrap_angle(math.pi / 2 + t.rotation_rad))
+    assert np.allclose(yaw, wrap_angle(math.pi / 2 + t.rotation_rad))
 
 
 def test_to_geodetic_inverts_to_virtual():

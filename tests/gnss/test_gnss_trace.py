@@ -9,7 +9,7 @@ import pytest
 
 from transport import gnss_trace as gt
 from transport import nmea
-from transport.gnss_trace import FixQuality, TimeBase
+from transport.gnss_fix import FixQuality, TimeBase
 
 DATA = Path(__file__).parent / "data"
 POS = DATA / "rtklib-py_demo5_b34f_f.pos"

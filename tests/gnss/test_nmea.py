@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from transport import nmea
-from transport.gnss_trace import FixQuality, GnssFix
+from transport.gnss_fix import FixQuality, GnssFix
 
 DATA = Path(__file__).parent / "data"
 NMEA_FILES = ["nmea_navsat_driver_test_nmea.log", "gpsd_nmea-rtk.log", "gpsd_skytraq-PX1172RH_DS.log"]

@@ -3,7 +3,7 @@ import time
 
 import pytest
 
-from rig.control_plane import ControlPlane, decode_records, encode_records, open_session, zenoh_config
+from runtime.control_plane import ControlPlane, decode_records, encode_records, open_session, zenoh_config
 from rig.supervisor import free_port
 
 

@@ -4,8 +4,8 @@ import json
 import can
 from mcap.reader import make_reader
 
-from rig.control_plane import encode_records
-from rig.recorder import McapRecorder
+from runtime.control_plane import encode_records
+from recorder.main import McapRecorder
 from transport.can_codec import VehicleCanCodec
 
 

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from rig.control_plane import encode_records
-from rig.recorder import McapRecorder
+from runtime.control_plane import encode_records
+from recorder.main import McapRecorder
 from rig.report import (DOCS_LAYOUT, DOCS_LAYOUT_VRU_IDS, foxglove_layout, load_run, message_path_values, report,
                         split_message_path)
 

@@ -22,8 +22,8 @@ import pymap3d
 import pytest
 from mcap.reader import make_reader
 
-from rig.control_plane import encode_records
-from rig.recorder import McapRecorder
+from runtime.control_plane import encode_records
+from recorder.main import McapRecorder
 from rig.report import VVE_PNGS, load_run, load_vve, report, vve_figures
 from virtual_env.frame_transform import FrameTransform, enu_to_geodetic
 

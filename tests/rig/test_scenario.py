@@ -1,8 +1,8 @@
 """Scenario files load, validate with errors that name file and key, and survive the supervisor's round trip."""
 import pytest
 
-from rig.errors import ScenarioError
-from rig.scenario import SCENARIO_DIR, Scenario, list_scenarios, load_scenario
+from runtime.errors import ScenarioError
+from runtime.scenario import SCENARIO_DIR, Scenario, list_scenarios, load_scenario
 
 FARS145 = (SCENARIO_DIR / "fars145.toml").read_text()
 

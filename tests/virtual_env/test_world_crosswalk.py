@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from rig.scenario import load_scenario
+from runtime.scenario import load_scenario
 from virtual_env.world import EgoPose, World
 
 NORTH = math.pi / 2

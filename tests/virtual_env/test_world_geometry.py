@@ -19,8 +19,8 @@ from virtual_env.geometry import (
     time_to_collision_s,
     time_to_reach_disc_s,
     time_to_reach_polygon_s,
-    wrap_angle,
 )
+from runtime.angles import wrap_angle
 
 coord = st.floats(-12.0, 12.0, allow_nan=False, allow_infinity=False)
 yaw = st.floats(-4.0, 4.0, allow_nan=False, allow_infinity=False)

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.recorder import recover_messages
-from rig.scenario import ActorSpec, Trigger
+from recorder.recovery import recover_messages
+from runtime.scenario import ActorSpec, Trigger
 from virtual_env.actors import Polyline, RecordedActor
 
 pytestmark = pytest.mark.e2e
@@ -71,7 +71,8 @@ def test_a_recorded_pedestrian_in_closed_loop_is_avoided(tmp_path, rig, scenario
 def test_a_vru_trace_recorded_in_the_same_area_goes_through_the_runs_own_transform(tmp_path, rig):
     """The walk was recorded about 1 km from where the car drive's replayed segment starts: with
     no landing point it is placed by the same transform as the car."""
-    from rig.vve import load_trace, transform_from_options
+    from virtual_env.frame_transform import transform_from_options
+    from virtual_env.trace_segment import load_trace
     run = rig.up(tmp_path / "same", "--scenario", "fars145", "--vve", "--trace", str(CAR_DRIVE),
                  "--vru-trace", str(WALK))
     assert run.returncode == 0, run.stderr[-2000:]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.recorder import recover_messages
+from recorder.recovery import recover_messages
 
 pytestmark = pytest.mark.e2e
 CAR_DRIVE = Path(__file__).resolve().parents[1] / "gnss" / "data" / "rtklib-py_demo5_b34f_f.pos"

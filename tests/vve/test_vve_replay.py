@@ -13,9 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.recorder import recover_messages
-from rig.scenario import load_scenario
-from rig.vve import VveOptions, prepare_vve, segment_fixes, transform_from_options, virtual_path
+from recorder.recovery import recover_messages
+from runtime.scenario import load_scenario
+from rig.vve import VveOptions, prepare_vve, virtual_path
+from virtual_env.frame_transform import transform_from_options
+from virtual_env.trace_segment import segment_fixes
 
 pytestmark = pytest.mark.e2e
 CAR_DRIVE = Path(__file__).resolve().parents[1] / "gnss" / "data" / "rtklib-py_demo5_b34f_f.pos"

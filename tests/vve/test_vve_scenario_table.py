@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from rig.errors import ScenarioError
-from rig.scenario import SCENARIO_DIR, _Loader
+from runtime.errors import ScenarioError
+from runtime.scenario import SCENARIO_DIR, _Loader
 from rig.vve import VveOptions, prepare_vve
 
 CAR_DRIVE = Path(__file__).resolve().parents[1] / "gnss" / "data" / "rtklib-py_demo5_b34f_f.pos"

@@ -15,9 +15,10 @@ import torch
 from gymnasium import spaces
 
 from ecu.learning.agents import (PRESETS, AgentConfig, DQNAgent, NumpyPolicy, ReplayBuffer, agent_config,
-                                 epsilon_at, inference_times, parse_overrides, td_targets)
+                                 epsilon_at, inference_times, parse_overrides, policy_to_torch, td_targets)
 from ecu.learning.evaluate import EvalOptions, evaluate
-from ecu.learning.train import TASKS, TrainOptions, make_env, train
+from ecu.learning.tasks import TASKS, make_env
+from ecu.learning.train import TrainOptions, train
 from rig.cli import build_parser, main
 
 CORRIDOR = "rig-test/Corridor-v0"
@@ -252,7 +253,7 @@ def test_numpy_policy_agrees_with_the_torch_network(exported):
     assert [policy.act(o) for o in obs[:50]] == q_torch[:50].argmax(1).tolist()
     np.testing.assert_allclose(policy.q_values(obs[0]), q_torch[0], rtol=1e-5, atol=1e-5)
     with torch.no_grad():
-        np.testing.assert_allclose(policy.to_torch()(torch.from_numpy(obs.reshape(500, 25))).numpy(), q_torch,
+        np.testing.assert_allclose(policy_to_torch(policy)(torch.from_numpy(obs.reshape(500, 25))).numpy(), q_torch,
                                    rtol=1e-6, atol=1e-6)
     with np.load(path) as z:
         assert all(z[k].dtype == np.float32 for k in z.files if k[0] in "wb" and k[1:].isdigit())
@@ -369,7 +370,8 @@ def test_cli_help_names_every_task_alias():
 
 
 def test_training_environment_settings_are_parsed_and_checked_by_the_environment():
-    from ecu.learning.train import make_env, parse_env_kwargs
+    from ecu.learning.tasks import make_env
+    from ecu.learning.train import parse_env_kwargs
     kw = parse_env_kwargs(["time_limit_s=40", "safety=false", "safety_controller=hocbf_qp", "n_lanes=3"])
     assert kw == {"time_limit_s": 40, "safety": False, "safety_controller": "hocbf_qp", "n_lanes": 3}
     env = make_env("lane3", **{k: v for k, v in kw.items() if k != "n_lanes"})

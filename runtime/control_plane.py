@@ -24,7 +24,7 @@ from typing import Any, Iterator
 
 import zenoh
 
-from rig.errors import RigInitializationError
+from runtime.errors import RigInitializationError
 
 _REC = struct.Struct("<HIq")  # topic length, data length, log time ns
 

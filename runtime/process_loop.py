@@ -2,7 +2,7 @@
 
 A process subclasses :class:`RigProcess`, builds its links in ``__init__`` and implements
 ``step()``. The base class owns the control plane: it reports health, waits for the start
-command, then runs either on its own :class:`~rig.clock.Ratekeeper` (real time) or on the
+command, then runs either on its own :class:`~runtime.clock.Ratekeeper` (real time) or on the
 supervisor's ticks (lockstep). In lockstep each tick says how many messages of each kind the
 process must have received before it steps (all that its peers sent up to the previous tick), so
 every run with the same inputs computes the same thing no matter how the OS schedules it.
@@ -19,12 +19,13 @@ import sys
 import time
 import traceback
 from pathlib import Path
+from typing import Protocol
 
-from rig.clock import ClockStats, Ratekeeper
-from rig.control_plane import ControlPlane, encode_records, open_session
-from rig.errors import RigError, RigTimeoutError
-from rig.run_config import RunConfig
-from rig.scenario import Scenario
+from runtime.clock import ClockStats, Ratekeeper
+from runtime.control_plane import ControlPlane, encode_records, open_session
+from runtime.errors import RigError, RigTimeoutError
+from runtime.run_config import RunConfig
+from runtime.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -33,20 +34,21 @@ SUPERVISOR_TIMEOUT_S = 30.0  # lockstep: no tick for this long means the supervi
 FINAL_DRAIN_TIMEOUT_S = 2.0
 
 
-class InputReader:
-    """A link a process receives on. ``poll(timeout)`` handles at most one message."""
+class InputReader(Protocol):
+    """A link end a process receives on (``transport.links.LinkEnd``): ``poll(timeout)`` handles
+    at most one message, ``counts`` says how many of each kind arrived."""
 
     counts: dict[str, int]
 
-    def poll(self, timeout: float) -> bool:  # pragma: no cover - interface
-        raise NotImplementedError
+    def poll(self, timeout: float) -> bool: ...
 
-    def drain(self) -> None:
-        while self.poll(0.0):
-            pass
+    def drain(self) -> None: ...
 
     def end_of_frame(self, t_ns: int) -> None:
         """Called once a frame after the inputs were read."""
+
+    def pump(self, t_ns: int) -> None:
+        """Sends what the link's impairment releases by ``t_ns``."""
 
 
 class RigProcess:
@@ -221,19 +223,12 @@ class RigProcess:
         """Send what the links' impairments release at this frame (held messages on idle links too)."""
         t_ns = int(round(frame * self.dt_s * 1e9))
         for reader in self.readers:
-            pump = getattr(reader, "pump", None)
-            if pump is not None:
-                pump(t_ns)
+            reader.pump(t_ns)
 
     @property
     def rate_scale(self) -> int:
         """``--rate-scale N``: each periodic message goes on the wire N times per cycle (load tests)."""
         return int(self.cfg.options.get("rate_scale", 1))
-
-    def impairments(self) -> dict:
-        """This process's sending links' impairments, from the run's ``--delay/--loss/...`` options."""
-        from transport.links import build_impairments
-        return build_impairments(self.cfg.options.get("impairment", {}), self.name, self.cfg.seed)
 
     def _poll_cmd(self) -> str | None:
         cmd = self._next_cmd(0.0)

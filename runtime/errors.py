@@ -22,6 +22,10 @@ class RigTimeoutError(RigError):
     """A process or message did not arrive in time (health, lockstep acknowledgement, inputs)."""
 
 
+class VveError(RigError):
+    """A GNSS trace or a VVE option that cannot be used, with what was wrong."""
+
+
 class ScenarioError(ValueError):
     """A scenario file is malformed; the message names the file, the key and what was expected."""
 

@@ -28,7 +28,7 @@ class RunConfig:
     safety: bool
     can: CanConfig
     udp: dict                 # process name -> [host, port] it binds
-    scenario: dict            # rig.scenario.Scenario.to_dict()
+    scenario: dict            # runtime.scenario.Scenario.to_dict()
     fmu_path: str = ""
     realtime_t0_ns: int = 0   # set in the start command, not here
     options: dict = field(default_factory=dict)

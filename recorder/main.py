@@ -20,7 +20,6 @@ import logging
 import os
 import queue
 import signal
-import struct
 import sys
 import time
 from collections import Counter
@@ -29,19 +28,15 @@ from pathlib import Path
 import can
 from mcap.writer import CompressionType, Writer
 
-from rig.channels import schema_for
-from rig.control_plane import ControlPlane, decode_records, key_source, open_session
-from rig.run_config import RunConfig
+from recorder.channels import schema_for
+from recorder.recovery import PROGRESS, PROGRESS_FILE
+from runtime.control_plane import ControlPlane, decode_records, key_source, open_session
+from runtime.run_config import RunConfig
 
 log = logging.getLogger("recorder")
 
 CHUNK_BYTES = 4 * 1024
 FINISH_TIMEOUT_S = 10.0
-# recorder.progress: the number of records handed to the MCAP writer so far (little-endian
-# uint64 at offset 0, rewritten after every batch). It survives a kill -9 in the page cache, so
-# after a crash the recovered count can be compared with what had been written.
-PROGRESS_FILE = "recorder.progress"
-_PROGRESS = struct.Struct("<Q")
 
 
 class McapRecorder:
@@ -60,7 +55,7 @@ class McapRecorder:
         self._candump = can.CanutilsLogWriter(run_dir / "can.log", channel=can_channel)
         self.records_written = 0
         self._progress_fd = os.open(run_dir / PROGRESS_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        os.pwrite(self._progress_fd, _PROGRESS.pack(0), 0)
+        os.pwrite(self._progress_fd, PROGRESS.pack(0), 0)
         self._closed = False
 
     def _channel(self, topic: str) -> int:
@@ -95,7 +90,7 @@ class McapRecorder:
         # was counted as written (a batch is one process's records of one tick).
         self._w.flush()
         self._candump.file.flush()
-        os.pwrite(self._progress_fd, _PROGRESS.pack(self.records_written), 0)
+        os.pwrite(self._progress_fd, PROGRESS.pack(self.records_written), 0)
 
     def _candump_frame(self, t_ns: int, data: bytes) -> None:
         frame = json.loads(data)
@@ -110,49 +105,6 @@ class McapRecorder:
             self._f.close()
             self._candump.stop()
             os.close(self._progress_fd)
-
-
-def records_written(run_dir: Path) -> int | None:
-    """How many records the recorder had handed to the MCAP writer (``recorder.progress``), or
-    None when the file is missing or damaged."""
-    try:
-        data = (Path(run_dir) / PROGRESS_FILE).read_bytes()
-    except OSError:
-        return None
-    return _PROGRESS.unpack(data)[0] if len(data) == _PROGRESS.size else None
-
-
-def recovery_report(run_dir: Path) -> dict:
-    """What a stream reader gets back from an unfinished ``run.mcap``, against what was written:
-    {"complete", "written", "recovered", "recovered_pct"} (``written`` None if unknown)."""
-    recovered, complete = recover_messages(Path(run_dir) / "run.mcap")
-    written = records_written(run_dir)
-    pct = round(100.0 * len(recovered) / written, 2) if written else None
-    return {"complete": complete, "written": written, "recovered": len(recovered), "recovered_pct": pct}
-
-
-def recover_messages(path: Path) -> tuple[list[tuple[str, int, bytes]], bool]:
-    """Every message a possibly unfinished ``run.mcap`` holds, read without seeking.
-
-    Returns ([(topic, log_time_ns, data)], complete): ``complete`` is False when the file ends
-    early (a recorder that was killed), in which case everything up to the last whole chunk is
-    returned.
-    """
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
-    channels: dict[int, str] = {}
-    out: list[tuple[str, int, bytes]] = []
-    with open(path, "rb") as f:
-        try:
-            for rec in StreamReader(f, skip_magic=False).records:
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
-                elif isinstance(rec, Message):
-                    out.append((channels.get(rec.channel_id, "?"), rec.log_time, rec.data))
-        except (McapError, EOFError, ValueError, struct.error):
-            return out, False
-    return out, True
 
 
 def main(argv: list[str] | None = None) -> int:

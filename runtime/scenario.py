@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from rig.errors import ScenarioError
+from runtime.errors import ScenarioError
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 ACTOR_KINDS = ("pedestrian", "bicyclist", "vehicle")

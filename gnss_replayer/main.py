@@ -12,9 +12,10 @@ from __future__ import annotations
 import logging
 import sys
 
-from rig.process_loop import RigProcess, process_main
-from rig.run_config import RunConfig
-from rig.vve import open_gnss_sender, segment_fixes
+from runtime.process_loop import RigProcess, process_main
+from runtime.run_config import RunConfig
+from transport.gnss_link import open_gnss_sender
+from virtual_env.trace_segment import segment_fixes
 
 log = logging.getLogger("gnss")
 

@@ -1,0 +1,73 @@
+"""A recorded GNSS trace as a run replays it: times as UTC time of day, motion filled in, the segment.
+
+Shared by the set-up (``rig.vve``, which picks the segment and the transform) and the GNSS
+replayer process (which re-reads the trace the run's config names).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from runtime.errors import VveError
+from transport.gnss_trace import GnssFix, ReadStats, TimeBase, read_trace
+from virtual_env.frame_transform import geodetic_to_enu
+
+GPS_UTC_LEAP_S = 18.0          # GPST - UTC since 2017-01-01
+SECONDS_PER_DAY = 86_400.0
+
+
+def utc_fixes(fixes: list[GnssFix]) -> list[GnssFix]:
+    """Times as UTC time of day (GPST traces lose the leap seconds; week times become times of day)."""
+    out = []
+    for f in fixes:
+        t = f.t_s
+        if f.time_base in (TimeBase.GPST_TIME_OF_DAY, TimeBase.GPST_TIME_OF_WEEK):
+            t -= GPS_UTC_LEAP_S
+        out.append(replace(f, t_s=t % SECONDS_PER_DAY, time_base=TimeBase.UTC_TIME_OF_DAY))
+    return out
+
+
+def fill_motion(fixes: list[GnssFix]) -> list[GnssFix]:
+    """Speed and course over ground from the neighbouring fixes where the trace has none (central
+    differences on the tangent plane; one-sided at the ends)."""
+    if len(fixes) < 2 or all(f.speed_mps is not None and f.course_deg is not None for f in fixes):
+        return list(fixes)
+    lat = np.array([f.lat_deg for f in fixes])
+    lon = np.array([f.lon_deg for f in fixes])
+    t = np.array([f.t_s for f in fixes])
+    e, n, _ = geodetic_to_enu(lat, lon, np.zeros_like(lat), lat[0], lon[0], 0.0)
+    out = []
+    for i, f in enumerate(fixes):
+        a, b = max(i - 1, 0), min(i + 1, len(fixes) - 1)
+        dt = t[b] - t[a]
+        de, dn = e[b] - e[a], n[b] - n[a]
+        speed = math.hypot(de, dn) / dt if dt > 0 else 0.0
+        course = math.degrees(math.atan2(de, dn)) % 360.0
+        out.append(replace(f, speed_mps=f.speed_mps if f.speed_mps is not None else speed,
+                           course_deg=f.course_deg if f.course_deg is not None else course))
+    return out
+
+
+def load_trace(path: Path) -> tuple[list[GnssFix], ReadStats]:
+    path = Path(path)
+    if not path.is_file():
+        raise VveError(f"GNSS trace {path}: no such file")
+    try:
+        fixes, stats = read_trace(path)
+    except OSError as exc:
+        raise VveError(f"GNSS trace {path}: {exc}") from None
+    if len(fixes) < 2:
+        raise VveError(f"GNSS trace {path}: {len(fixes)} usable fixes (need 2 or more); reader counts: {stats}")
+    return fill_motion(utc_fixes(fixes)), stats
+
+
+def segment_fixes(vve: dict) -> list[GnssFix]:
+    """The fixes a run replays (re-read from the trace the config names)."""
+    fixes, _ = load_trace(Path(vve["trace"]))
+    t0 = fixes[0].t_s
+    start = vve["segment_start_s"]
+    first = next(i for i, f in enumerate(fixes) if f.t_s - t0 >= start - 1e-6)
+    return fixes[first:]
