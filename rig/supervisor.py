@@ -23,6 +23,7 @@ from datetime import datetime
 from pathlib import Path
 
 from rig.process_table import CAN_BUS_MODULE, processes_for
+from rig.summary import build_summary, format_summary
 from rig.vve import VveOptions, prepare_vve
 from runtime.control_plane import ControlPlane, key_source, open_session
 from runtime.errors import RigError, RigInitializationError, RigOperationError, RigTimeoutError
@@ -113,6 +114,7 @@ class Supervisor:
         self._tty = sys.stderr.isatty()
         self._sent_total: dict[str, int] = {}
         self._consumers = message_consumers()
+        self.dt_s = DT_S
         self.can_description: str | None = None
         self._heard: dict[str, float] = {}   # real time: when each process was last heard of
         self._failed: set[str] = set()
@@ -456,7 +458,6 @@ class Supervisor:
                 p.wait()
 
     def run(self) -> int:
-        from rig.summary import build_summary, format_summary
         prev = signal.signal(signal.SIGINT, lambda *_: setattr(self, "_interrupted", True))
         prev_term = signal.signal(signal.SIGTERM, lambda *_: setattr(self, "_interrupted", True))
         t_wall = time.monotonic()

@@ -1,0 +1,66 @@
+"""The run's verdict and counts: ``summary.json`` and the one-screen text at the end of ``rig up``.
+
+:func:`build_summary` puts together the parts: the link counts and checks (``links``), the verdict
+and its reason (``verdict``); :func:`format_summary` (``text``) writes the one screen.
+"""
+from __future__ import annotations
+
+from rig.summary.links import can_bus_load, link_checks, link_table, mark_unreceived
+from rig.summary.text import format_summary
+from rig.summary.verdict import rig_problems, verdict_and_reason, vve_summary
+
+__all__ = ["build_summary", "format_summary", "can_bus_load"]
+
+
+def _timing(sup, sim_s: float, wall_total_s: float, reports: dict) -> dict:
+    clocks = {n: r.get("clock", {}) for n, r in reports.items() if "clock" in r}
+    return {
+        "sim_time_s": round(sim_s, 3), "run_wall_time_s": round(sup.wall_s, 3),
+        "total_wall_time_s": round(wall_total_s, 3),
+        "realtime_factor": round(sim_s / sup.wall_s, 3) if sup.wall_s > 0 else None,
+        "deadline_misses": {n: c.get("deadline_misses", 0) for n, c in clocks.items()},
+        "slow_process_waits": getattr(sup, "busy_extensions", 0),
+        "clocks": clocks,
+    }
+
+
+def build_summary(sup, wall_total_s: float) -> dict:
+    """``summary.json`` of the run the supervisor ``sup`` ran (its reports, options and timing)."""
+    reports = sup.reports
+    world = reports.get("world", {})
+    links = link_table({k: v for k, v in reports.items() if k != "recorder"})
+    mark_unreceived(links, set(sup.procs))
+    recorder = reports.get("recorder")
+    sim_s = sup.frames_run * sup.dt_s
+    problems, recovery = rig_problems(sup, reports, recorder)
+    vve = getattr(sup, "vve", None)
+    vve_part = vve_summary(vve, reports, world) if vve else None
+    verdict, reason = verdict_and_reason(sup.scenario, world, problems, vve_part,
+                                         replay=bool(vve and vve["mode"] == "replay"))
+    checks = link_checks(reports, links)
+    return {
+        "scenario": sup.scenario.name, "run_dir": str(sup.run_dir),
+        "time_mode": "realtime" if sup.opts.realtime else "lockstep", "safety": sup.opts.safety,
+        "verdict": verdict, "reason": reason,
+        "error_detected_monotonic_ns": sup.error_detected_ns,
+        "collision": bool(world.get("collision", False)), "min_distance_m": world.get("min_distance_m"),
+        "ego_finished": bool(world.get("finished", False)),
+        "vru": world.get("vru", {}),
+        "crosswalks": world.get("crosswalks", []),
+        "lateral": world.get("lateral", {}),
+        **_timing(sup, sim_s, wall_total_s, reports),
+        "can_bus": sup.can_description,
+        "can_bus_load": can_bus_load(links.get("can", {}), sim_s),
+        "rate_scale": sup.opts.rate_scale,
+        "links": links,
+        "impairment": checks["impairment"],
+        "e2e": checks["e2e"],
+        "saturated": checks["saturated"],
+        "foreign": checks["foreign"],
+        "watchdogs": {n: r["watchdog"] for n, r in reports.items() if "watchdog" in r},
+        "totals": checks["totals"],
+        "recorder": recorder,
+        "recording_recovery": recovery,
+        "vve": vve_part,
+        "ecu": reports.get("ecu", {}).get("findings", {}),
+    }

@@ -1,0 +1,143 @@
+"""The one-screen text at the end of ``rig up``, from ``summary.json``'s dict, one section a function."""
+from __future__ import annotations
+
+import math
+
+MAX_VRU_LINES = 5  # the closest ones; the summary must fit one screen
+RULE = 72
+
+
+def _num(v, unit: str) -> str:
+    return "-" if v is None else f"{v:.2f} {unit}"
+
+
+def _head(s: dict) -> list[str]:
+    d = s["min_distance_m"]
+    lines = [
+        "=" * RULE,
+        f" {s['scenario']}  {s['time_mode']}  safety filter {'on' if s['safety'] else 'OFF'}   "
+        f"VERDICT: {s['verdict'].upper()}",
+        f" {s['reason']}",
+    ]
+    lines += _vve(s.get("vve"))
+    lines += ["-" * RULE,
+              f" collision: {'YES' if s['collision'] else 'no'}    minimum distance: "
+              f"{'-' if d is None else f'{d:.2f} m'}    ego finished: {'yes' if s['ego_finished'] else 'no'}"]
+    return lines
+
+
+def _vve(vve: dict | None) -> list[str]:
+    if not vve:
+        return []
+    if vve["mode"] == "replay":
+        q = ", ".join(f"{k} {n}" for k, n in (vve.get("quality_sent") or {}).items())
+        lines = [f" VVE {vve['mode']}: {vve['trace']} from {vve['segment_start_s']:.0f} s, "
+                 f"{vve['fixes_sent']} fixes sent ({q})"]
+    else:
+        lines = [f" VVE {vve['mode']}"]
+    ecu = vve.get("ecu") or {}
+    if ecu.get("rtk_fix_lost_episodes"):
+        lines.append(f" RTK fix lost {ecu['rtk_fix_lost_episodes']} times (ECU safe state after the timeout)")
+    return lines
+
+
+def _vrus_and_crosswalks(s: dict) -> list[str]:
+    vrus = sorted((s.get("vru") or {}).items(),
+                  key=lambda kv: math.inf if kv[1].get("min_distance_m") is None else kv[1]["min_distance_m"])
+    lines = [f"   VRU {vid} ({m.get('kind', '?')}): min distance {_num(m.get('min_distance_m'), 'm')}, "
+             f"min TTC {_num(m.get('min_ttc_s'), 's')}, time-to-zone gap {_num(m.get('min_time_to_zone_gap_s'), 's')}"
+             for vid, m in vrus[:MAX_VRU_LINES]]
+    if len(vrus) > MAX_VRU_LINES:
+        lines.append(f"   ... and {len(vrus) - MAX_VRU_LINES} more VRUs, further away (all in summary.json)")
+    for c in s.get("crosswalks") or []:
+        lines.append(f"   crosswalk {c['index']}: occupied for {c['occupied_s']:.1f} s; ego "
+                     + ("stopped short of it while occupied" if c["stopped_before"] else "never stopped short of it")
+                     + (f"; ON IT WHILE OCCUPIED at t={c['entered_occupied_t_s']:.2f} s" if c["entered_while_occupied"]
+                        else "; never on it while occupied"))
+    return lines
+
+
+def _tracking_and_time(s: dict) -> list[str]:
+    lines = []
+    lat = s.get("lateral") or {}
+    if lat.get("max_abs_error_m") is not None and lat.get("rms_error_m") is not None:
+        lines.append(f" lateral error from the route: max {lat['max_abs_error_m']:.3f} m, RMS {lat['rms_error_m']:.3f} m"
+                     + ("  DIVERGED" if lat.get("diverged") else ""))
+    rtf = s["realtime_factor"]
+    lines.append(f" simulated {s['sim_time_s']:.2f} s in {s['run_wall_time_s']:.2f} s"
+                 f" (real-time factor {'-' if rtf is None else rtf})")
+    if s.get("slow_process_waits"):
+        lines.append(f" the machine was overloaded: {s['slow_process_waits']} times a process answered late "
+                     f"but was busy, and was given more time")
+    misses = s.get("deadline_misses") or {}
+    if misses:
+        lines.append(" deadline misses: " + ", ".join(f"{n} {c}" for n, c in sorted(misses.items())))
+    return lines
+
+
+def _can_bus(s: dict) -> list[str]:
+    lines = []
+    if s.get("can_bus"):
+        lines.append(f" CAN: {s['can_bus']}")
+    load = s.get("can_bus_load")
+    if load:
+        lines.append(f" CAN bus load (simulated time, {load['bitrate_bps'] // 1000} kbit/s): "
+                     f"{load['load_min_pct']}-{load['load_max_pct']} %"
+                     + ("  OVER CAPACITY: a real bus at this bit rate could not carry it"
+                        if load["load_min_pct"] > 100 else ""))
+    if (s.get("rate_scale") or 1) > 1:
+        lines.append(f" load test: every periodic message sent {s['rate_scale']} times per cycle (--rate-scale)")
+    return lines
+
+
+def _link_rows(s: dict) -> list[str]:
+    lines = [f" {'link':<28}{'sent':>9}{'received':>10}{'dropped':>9}"]
+    for kind in ("can", "udp", "gnss"):
+        for msg, c in s["links"].get(kind, {}).items():
+            if c["sent"] == 0 and c["received"] == 0:
+                continue  # a message nobody in this run sends (VVE replay: the plant's state frames)
+            if "receiver" in c:  # nobody in the rig listens (VVE replay: the real car's actuators)
+                lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{'-':>10}{'-':>9}  (for the real car)")
+            else:
+                lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{c['received']:>10}{c['dropped']:>9}")
+    for link, st in (s.get("impairment") or {}).items():
+        lines.append(f"  impairment {link}: {st['spec']}: {st['submitted']} submitted, {st['dropped']} lost, "
+                     f"{st['duplicated']} duplicated, {st['reordered']} held back, {st['pending_at_end']} in flight at the end")
+    return lines
+
+
+def _checks(s: dict) -> list[str]:
+    lines = []
+    bad = {k: {st: n for st, n in v["counts"].items() if st != "OK"} for k, v in (s.get("e2e") or {}).items()}
+    bad = {k: v for k, v in bad.items() if v}
+    if s.get("e2e"):
+        lines.append("  E2E checks: " + ("every frame and datagram OK" if not bad else
+                     "; ".join(f"{k} " + ", ".join(f"{st} {n}" for st, n in v.items()) for k, v in bad.items())))
+    if s.get("saturated"):
+        lines.append("  sent saturated to the DBC range: " + ", ".join(f"{k} {v}" for k, v in s["saturated"].items()))
+    foreign = {k: v for k, v in (s.get("foreign") or {}).items() if v}
+    if foreign:
+        lines.append("  not from the peer (dropped): " + ", ".join(f"{k} {v}" for k, v in foreign.items()))
+    for proc, wd in (s.get("watchdogs") or {}).items():
+        if wd.get("safe_state_entries"):
+            lines.append(f"  watchdog {proc}: safe state entered {wd['safe_state_entries']} times "
+                         f"({wd.get('safe_state_frames', 0)} frames), reasons {wd.get('reasons')}")
+    return lines
+
+
+def _totals_and_recording(s: dict) -> list[str]:
+    t = s["totals"]
+    lines = [f"  {'CAN frames total':<27}{t['can']['sent']:>9}{t['can']['received']:>10}{t['can']['dropped']:>9}",
+             f"  {'UDP datagrams total':<27}{t['udp']['sent']:>9}{t['udp']['received']:>10}{t['udp']['dropped']:>9}"]
+    rec = s.get("recorder") or {}
+    if rec:
+        lines.append(f" recorded {sum(rec.get('per_topic', {}).values())} records in "
+                     f"{len(rec.get('per_topic', {}))} channels -> {s['run_dir']}/run.mcap")
+    return lines + ["=" * RULE]
+
+
+SECTIONS = (_head, _vrus_and_crosswalks, _tracking_and_time, _can_bus, _link_rows, _checks, _totals_and_recording)
+
+
+def format_summary(s: dict) -> str:
+    return "\n".join(line for section in SECTIONS for line in section(s))

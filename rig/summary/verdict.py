@@ -1,0 +1,110 @@
+"""The run's verdict and its reason: what went wrong with the rig itself, else the scenario's
+pass criteria in order (collision, distance, divergence, lateral error, crosswalks, finishing)."""
+from __future__ import annotations
+
+from recorder.recovery import recovery_report
+
+
+def rig_problems(sup, reports: dict, recorder: dict | None) -> tuple[list[str], dict | None]:
+    """What makes the run an error (a process's failure, a missing report, an unfinished
+    recording), and the recovery of ``run.mcap`` when the recorder did not report."""
+    problems: list[str] = []
+    if sup.error:
+        problems.append(sup.error)
+    for name in ("plant", "gnss", "ecu", "world"):
+        if name in sup.procs and name not in reports:
+            problems.append(f"no final report from {name}")
+    recovery = None
+    if sup.procs and recorder is None:
+        recovery = recovery_report(sup.run_dir)
+        if recovery["complete"]:
+            problems.append("the recorder did not report")
+        else:
+            known = (f"{recovery['recovered']} of {recovery['written']} records written "
+                     f"({recovery['recovered_pct']} %)") if recovery["written"] else f"{recovery['recovered']} records"
+            problems.append(f"the recorder did not report; run.mcap is unfinished: a stream reader "
+                            f"(recorder.recovery.recover_messages) recovers {known}")
+    elif recorder and recorder.get("missing"):
+        problems.append(f"records missing from run.mcap: {recorder['missing']}")
+    return problems, recovery
+
+
+def actor_name(world: dict, actor_id) -> str:
+    """"VRU 1 (bicyclist)" for an actor the world measured, else "actor 1"."""
+    m = (world.get("vru") or {}).get(str(actor_id)) or (world.get("vru") or {}).get(actor_id)
+    return f"VRU {actor_id} ({m['kind']})" if m and m.get("kind") else f"actor {actor_id}"
+
+
+def vve_summary(vve: dict, reports: dict, world: dict) -> dict:
+    """VVE: the trace, the transform, what the receivers saw, and when the ECU first reacted."""
+    ecu = reports.get("ecu", {})
+    first = (ecu.get("findings") or {}).get("first_intervention_t_s")
+    contact = world.get("collision_t_s")
+    if first is None:
+        finding = "the ECU never intervened"
+    else:
+        finding = f"the ECU first intervened (braking) at t={first:.2f} s"
+    if contact is not None:
+        finding += (f"; on the recorded path the car meets {actor_name(world, world.get('collision_with'))} "
+                    f"at t={contact:.2f} s"
+                    + (f", {contact - first:.2f} s after that first intervention" if first is not None else ""))
+    elif world.get("min_distance_m") is not None:
+        finding += f"; the recorded path passes the VRUs at {world['min_distance_m']:.2f} m at the least"
+    gnss = reports.get("gnss", {})
+    return {"mode": vve["mode"], "trace": vve["trace"], "segment_start_s": round(vve["segment_start_s"], 3),
+            "fixes_sent": gnss.get("fixes_sent"), "quality_sent": gnss.get("quality_sent"),
+            "ecu": ecu.get("vve"), "transform": vve["transform"], "actors_moved": vve["actors_moved"],
+            "first_intervention_t_s": first, "contact_t_s": contact, "finding": finding}
+
+
+def _failed_criterion(scenario, world: dict) -> str | None:
+    """The first pass criterion the run broke, as the reason, or None."""
+    pc = scenario.pass_criteria
+    min_d = world.get("min_distance_m")
+    lateral = world.get("lateral", {})
+    if world.get("collision"):
+        t = world.get("collision_t_s")
+        return (f"collision with {actor_name(world, world.get('collision_with'))}"
+                + ("" if t is None else f" at t={t:.2f} s"))
+    if min_d is not None and min_d < pc.min_distance_m:
+        return f"minimum distance {min_d:.2f} m < {pc.min_distance_m} m"
+    if lateral.get("diverged"):
+        return f"the ego diverged from its route (over {scenario.end.diverged_lateral_error_m} m)"
+    if pc.max_lateral_error_m is not None and (lateral.get("max_abs_error_m") or 0.0) > pc.max_lateral_error_m:
+        return f"maximum lateral error {lateral['max_abs_error_m']:.2f} m > {pc.max_lateral_error_m} m"
+    entered = [c for c in world.get("crosswalks", []) if c.get("entered_while_occupied")]
+    if pc.yield_at_crosswalks and entered:
+        c = entered[0]
+        return (f"the ego entered crosswalk {c['index']} at t={c['entered_occupied_t_s']:.2f} s "
+                "while a pedestrian was on it")
+    if pc.ego_must_finish and not world.get("finished", False):
+        return "the ego did not finish the route in time"
+    return None
+
+
+def _criteria_met(scenario, world: dict) -> str:
+    pc = scenario.pass_criteria
+    met = ["no collision"]
+    if world.get("min_distance_m") is not None:
+        met.append(f"minimum distance >= {pc.min_distance_m} m")
+    if pc.max_lateral_error_m is not None:
+        met.append(f"lateral error <= {pc.max_lateral_error_m} m")
+    if pc.yield_at_crosswalks:
+        met.append("never on an occupied crosswalk")
+    if pc.ego_must_finish:
+        met.append("route finished")
+    return ", ".join(met)
+
+
+def verdict_and_reason(scenario, world: dict, problems: list[str], vve_finding: dict | None,
+                       replay: bool) -> tuple[str, str]:
+    """("error" | "replayed" | "fail" | "pass", the reason in words)."""
+    if problems:
+        return "error", "; ".join(problems)
+    if replay:
+        # Open loop: the recorded car cannot react, so there is no pass or fail, only what the ECU did.
+        return "replayed", vve_finding["finding"]
+    failed = _failed_criterion(scenario, world)
+    if failed is not None:
+        return "fail", failed
+    return "pass", _criteria_met(scenario, world)
