@@ -6,6 +6,7 @@ loads it and picks the greedy action. The ECU imports neither torch nor gymnasiu
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -51,8 +52,13 @@ class NumpyPolicy:
                 n = int(z["n_layers"])
                 weights = [(z[f"w{i}"], z[f"b{i}"]) for i in range(n)]
                 return cls(weights, tuple(z["obs_shape"]), json.loads(str(z["meta_json"])))
-        except (OSError, KeyError, EOFError) as exc:
+        except (OSError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{path}: cannot read the policy: {exc}") from exc
+        except ValueError as exc:
+            if str(exc).startswith(str(path)):
+                raise
+            # numpy's own words ("pickled data", "allow_pickle") say nothing to a user: not an .npz
+            raise ValueError(f"{path}: not a policy file (a {NPZ_FORMAT} .npz written by rig train)") from exc
 
     def q_values(self, obs) -> np.ndarray:
         """Q of every action: shape (n_actions,) for one observation, (N, n_actions) for a stack of N."""

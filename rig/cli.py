@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import logging
+import os
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -13,7 +15,8 @@ from runtime.errors import RigError, ScenarioError
 def _cmd_up(args: argparse.Namespace) -> int:
     from rig.supervisor import EXIT_ERROR, UpOptions, up
     try:
-        opts = UpOptions(scenario=args.scenario, out=args.out, realtime=args.realtime, safety=not args.no_safety,
+        opts = UpOptions(scenario=args.scenario, out=args.out, replace=args.replace, realtime=args.realtime,
+                         safety=not args.no_safety,
                          can_interface=args.can_interface, can_channel=args.can_channel,
                          can_host=args.can_host, can_port=args.can_port, seed=args.seed,
                          progress=not args.quiet, lateral=args.lateral,
@@ -159,7 +162,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from ecu.learning.agents import parse_overrides
     from ecu.learning.train import TrainOptions, parse_env_kwargs, train
     try:
-        opts = TrainOptions(task=args.task, seed=args.seed, steps=args.steps, out=args.out, preset=args.preset,
+        opts = TrainOptions(task=args.task, seed=args.seed, steps=args.steps, out=args.out, replace=args.replace,
+                            preset=args.preset,
                             overrides=parse_overrides(args.set), env_kwargs=parse_env_kwargs(args.env),
                             checkpoint_every=args.checkpoint_every,
                             eval_episodes=args.eval_episodes, progress=not args.quiet)
@@ -178,7 +182,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from ecu.learning.model_card import format_table
     try:
         res = evaluate(EvalOptions(task=args.task, weights=args.weights, episodes=args.episodes, seed0=args.seed0,
-                                   cbf=not args.no_cbf, out=args.out, update_card=args.update_card,
+                                   cbf=not args.no_cbf, out=args.out, replace=args.replace,
+                                   update_card=args.update_card,
                                    progress=not args.quiet))
     except (RigError, ValueError) as exc:
         print(f"rig eval: {exc}", file=sys.stderr)
@@ -200,7 +205,8 @@ def _add_learning_parsers(sub) -> None:
     t.add_argument("task", metavar="TASK", help=f"a gymnasium id or an alias ({aliases})")
     t.add_argument("--seed", type=int, required=True, help="seeds the nets, exploration, replay and the env")
     t.add_argument("--steps", type=int, default=300_000, help="environment steps (default 300000)")
-    t.add_argument("--out", type=Path, default=None, help="run folder (default: a new one under runs/)")
+    t.add_argument("--out", type=Path, default=None, help="run folder, new or empty (default: a new one under runs/)")
+    t.add_argument("--replace", action="store_true", help="--out holds an earlier training run: remove it first")
     t.add_argument("--preset", choices=["dqn", "ddqn"], default="ddqn", help="the seed's settings (default ddqn)")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one agent setting, e.g. eps_decay_steps=50000 or hidden=64,64 (repeatable)")
@@ -218,18 +224,31 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--episodes", type=int, default=200, help="default 200")
     e.add_argument("--seed0", type=int, default=10_000, help="episode i uses seed SEED0 + i (default 10000)")
     e.add_argument("--no-cbf", action="store_true", help="make the env with cbf=False (no CBF-QP layer)")
-    e.add_argument("--out", type=Path, default=None, help="results JSON (default: eval_[no_]cbf.json by the weights)")
+    e.add_argument("--out", type=Path, default=None,
+                   help="results JSON (default: runs/eval-TASK-TIME/eval_[no_]cbf.json; never over a tracked file)")
     e.add_argument("--update-card", action="store_true", help="add the result to the model card by the weights")
-    e.add_argument("--quiet", action="store_true")
+    e.add_argument("--replace", action="store_true", help="overwrite an existing --out file")
+    e.add_argument("--quiet", action="store_true", help="no progress line")
     e.set_defaults(func=_cmd_eval)
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("vve-rig")
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree that was not installed
+        return "(not installed)"
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rig", description="Vehicle HIL / VVE co-simulation rig")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
     u = sub.add_parser("up", help="run a scenario across the plant, ECU and world processes")
     u.add_argument("--scenario", required=True, help="scenario name (scenarios/NAME.toml) or a .toml path")
-    u.add_argument("--out", type=Path, default=None, help="folder for the run's files (default: a new one under runs/)")
+    u.add_argument("--out", type=Path, default=None,
+                   help="folder for the run's files, new or empty (default: a new one under runs/)")
+    u.add_argument("--replace", action="store_true",
+                   help="--out holds an earlier run: remove it and write the new one")
     u.add_argument("--realtime", action="store_true", help="wall-clock 100 Hz instead of lockstep")
     u.add_argument("--no-safety", action="store_true", help="run with the ECU's safety filter off")
     u.add_argument("--can-interface", default="auto",
@@ -271,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a lost fix puts the ECU in its safe state after S seconds (default: [vve], else 1)")
     u.set_defaults(func=_cmd_up)
     w = sub.add_parser("sweep", help="a grid of rig up runs in parallel, with CSV, JSON, plots and a table")
-    w.add_argument("--scenario", required=True)
+    w.add_argument("--scenario", required=True, help="scenario name (scenarios/NAME.toml) or a .toml path")
     w.add_argument("--out", type=Path, default=None, help="sweep folder (default: a new one under runs/)")
     w.add_argument("--delay", action="append", default=[], metavar="LINK=V1,V2,...", help="grid of delays [s]")
     w.add_argument("--loss", action="append", default=[], metavar="LINK=V1,V2,...", help="grid of loss probabilities")
@@ -282,19 +301,21 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--up-arg", action="append", default=[], help="extra argument for every rig up (repeatable)")
     w.add_argument("--check", choices=["delay-tolerance"], default=None,
                    help="check a finding on the results (exit 1 if it does not hold)")
-    w.add_argument("--quiet", action="store_true")
+    w.add_argument("--quiet", action="store_true", help="no progress line")
     w.set_defaults(func=_cmd_sweep)
-    s = sub.add_parser("scenarios", help="list the scenario files")
+    s = sub.add_parser("scenarios", help="list the scenario files (scenarios/*.toml) and check each")
     s.set_defaults(func=_cmd_scenarios)
     c = sub.add_parser("catalogue", help="every catalogue scenario with the safety layer off and on: the table")
     c.add_argument("--scenarios", default=None, metavar="S1,S2,...", help="only these (default: catalogue = true)")
     c.add_argument("--out", type=Path, default=None, help="folder (default: a new one under runs/)")
     c.add_argument("--jobs", type=int, default=0, help="runs in parallel (default: the number of cores)")
-    c.add_argument("--quiet", action="store_true")
+    c.add_argument("--quiet", action="store_true", help="no progress line")
     c.set_defaults(func=_cmd_catalogue)
     r = sub.add_parser("report", help="plots, an HTML page and a Foxglove layout of a run, from its run.mcap")
     r.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run's folder (the one that holds run.mcap)")
-    r.add_argument("--out", type=Path, default=None, help="folder for the report (default: RUN_DIR/report)")
+    r.add_argument("--out", type=Path, default=None,
+                   help="folder for the report, new, empty or an earlier report, which is replaced "
+                        "(default: RUN_DIR/report)")
     r.set_defaults(func=_cmd_report)
     _add_learning_parsers(sub)
     return ap
@@ -303,7 +324,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except BrokenPipeError:
+        # `rig scenarios | head`: the reader left; say nothing more (Python's documented recipe)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import logging
 import os
 import queue
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from runtime.output_dir import check_output_dir, make_output_dir
 from rig.process_table import CAN_BUS_MODULE, processes_for
 from rig.summary import build_summary, format_summary
 from rig.vve import VveOptions, prepare_vve
@@ -43,12 +45,15 @@ BUSY_LIMIT_S = 5.0
 REPORT_TIMEOUT_S = 10.0
 STOP_GRACE_S = 3.0
 DT_S = 0.01
+PROGRESS_TTY_S = 0.1     # terminal: redraw the progress line at most this often (wall time)
+PROGRESS_PIPE_S = 5.0    # pipe or file: one progress line per this much simulated time
 
 
 @dataclass
 class UpOptions:
     scenario: str
     out: Path | None = None
+    replace: bool = False                               # --replace: an earlier run in ``out`` is removed first
     realtime: bool = False
     safety: bool = True
     can_interface: str = "auto"
@@ -80,26 +85,40 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
-def new_run_dir(scenario: str, out: Path | None) -> Path:
+def new_run_dir(scenario: str, out: Path | None, replace: bool = False) -> Path:
+    """The run's folder: ``out`` (new or empty, or an earlier run with ``replace``), else a new one
+    under ``runs/``. Never an earlier run's or a user's files mixed with the new ones."""
     if out is None:
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path("runs") / f"{stamp}-{scenario}-{uuid.uuid4().hex[:6]}"
-    out.mkdir(parents=True, exist_ok=True)
+    make_output_dir(out, "run", replace)
     (out / "logs").mkdir(exist_ok=True)
     return out
+
+
+def _check_lateral_option(name: str) -> None:
+    from ecu.controllers import known_controllers
+    if name not in known_controllers("lateral"):
+        raise ValueError(f"--lateral: unknown lateral controller {name!r}; known: "
+                         f"{', '.join(known_controllers('lateral'))}")
 
 
 class Supervisor:
     def __init__(self, opts: UpOptions) -> None:
         self.opts = opts
+        # Everything is checked before the run folder is made: a run that cannot start leaves nothing.
         self.scenario: Scenario = load_scenario(opts.scenario)
         if opts.lateral:
+            _check_lateral_option(opts.lateral)
             self.scenario = dataclasses.replace(
                 self.scenario, ecu=dataclasses.replace(self.scenario.ecu, lateral=opts.lateral))
-        self.run_dir = new_run_dir(self.scenario.name, opts.out)
+        self._check_controllers()
+        if opts.out is not None:
+            check_output_dir(opts.out, "run", opts.replace)
         self.vve: dict | None = None
         if opts.vve is not None:
             self.scenario, self.vve = prepare_vve(self.scenario, opts.vve, say=self._say)
+        self.run_dir = new_run_dir(self.scenario.name, opts.out, opts.replace)
         self.processes = processes_for(self.vve["mode"] if self.vve else None)
         self.lockstep_names = tuple(p.name for p in self.processes if p.lockstep)
         self.procs: dict[str, subprocess.Popen] = {}
@@ -112,6 +131,8 @@ class Supervisor:
         self.wall_s = 0.0
         self._interrupted = False
         self._tty = sys.stderr.isatty()
+        self._last_progress = -math.inf        # wall time of the last redraw (terminal)
+        self._last_progress_bucket = -1        # the last 5 s of simulated time printed (pipe)
         self._sent_total: dict[str, int] = {}
         self._consumers = message_consumers()
         self.dt_s = DT_S
@@ -186,7 +207,6 @@ class Supervisor:
 
     def _configure(self) -> RunConfig:
         from plant.fmu_build import ensure_fmu
-        self._check_controllers()
         t0 = time.monotonic()
         fmu = ensure_fmu()
         if time.monotonic() - t0 > 1.0:
@@ -291,6 +311,8 @@ class Supervisor:
 
     # --- running -----------------------------------------------------------------------------------
     def _progress(self, t_s: float, final: bool = False) -> None:
+        """The progress line: redrawn at most every 0.1 s of wall time on a terminal, else one line
+        per 5 s of simulated time; in both time modes (real time samples ``t_s`` off the clock)."""
         if not self.opts.progress:
             return
         st = self.world_status
@@ -298,11 +320,16 @@ class Supervisor:
         line = (f"t={t_s:6.2f} s  ego {st.get('ego_speed_mps', 0.0):5.2f} m/s  "
                 f"min distance {'-' if d is None else f'{d:6.2f} m'}  "
                 f"{'COLLISION' if st.get('collision') else ''}")
+        now = time.monotonic()
         if self._tty:
-            if final or int(round(t_s / DT_S)) % 10 == 0:
+            if final or now - self._last_progress >= PROGRESS_TTY_S:
                 print("\r" + line.ljust(78), end="\n" if final else "", file=sys.stderr, flush=True)
-        elif final or int(round(t_s / DT_S)) % 500 == 0:
-            self._say(line)
+                self._last_progress = now
+        else:
+            bucket = int(t_s // PROGRESS_PIPE_S)
+            if final or bucket > self._last_progress_bucket:
+                self._say(line)
+                self._last_progress_bucket = bucket
 
     def _run_lockstep(self, max_frames: int) -> None:
         sent_total = self._sent_total
@@ -364,6 +391,21 @@ class Supervisor:
     def _run_realtime(self, max_frames: int) -> None:
         t0_ns = time.monotonic_ns() + 300_000_000
         self.cp.put_json({"op": "start", "t0_ns": t0_ns}, "cmd")
+        try:
+            self._pace_realtime(t0_ns, max_frames)
+        finally:  # also after an interrupt or an error: the summary says how far the run got
+            self._drain_health_quietly()
+            t_s = float(self.world_status.get("t_s", 0.0))
+            self.frames_run = int(t_s / DT_S) + 1 if self.world_status else 0
+            self.wall_s = max(0.0, (time.monotonic_ns() - t0_ns) / 1e9)
+
+    def _drain_health_quietly(self) -> None:
+        try:
+            self._drain_health()
+        except RigError:
+            pass
+
+    def _pace_realtime(self, t0_ns: int, max_frames: int) -> None:
         end_ns = t0_ns + int(max_frames * DT_S * 1e9)
         last_print = 0.0
         self._heard = {n: time.monotonic() + 1.0 for n in self.lockstep_names}
@@ -387,8 +429,6 @@ class Supervisor:
             if self.world_status.get("done"):
                 break
             time.sleep(0.01)
-        self.frames_run = int(self.world_status.get("t_s", 0.0) / DT_S) + 1
-        self.wall_s = (time.monotonic_ns() - t0_ns) / 1e9
 
     def _stop(self) -> None:
         """Stop the lockstep processes, collect their reports, then close the recording."""
@@ -474,8 +514,10 @@ class Supervisor:
             max_frames = int(round(self.scenario.end.duration_s / DT_S))
             if cfg.time_mode == "lockstep":
                 t_run = time.monotonic()
-                self._run_lockstep(max_frames)
-                self.wall_s = time.monotonic() - t_run
+                try:
+                    self._run_lockstep(max_frames)
+                finally:  # also after an interrupt: the wall time the frames run took
+                    self.wall_s = time.monotonic() - t_run
             else:
                 self._run_realtime(max_frames)
             self._progress(self.frames_run * DT_S, final=True)

@@ -51,6 +51,13 @@ def fill_motion(fixes: list[GnssFix]) -> list[GnssFix]:
     return out
 
 
+def describe_read_stats(stats: ReadStats) -> str:
+    """``ReadStats`` in words: "476 lines: 476 bad fields" (the counters that are not zero)."""
+    counts = {k: v for k, v in vars(stats).items() if k not in ("lines", "fixes") and v}
+    parts = [f"{v} {k.replace('_', ' ')}" for k, v in counts.items()]
+    return f"{stats.lines} lines, {stats.fixes} fixes" + (": " + ", ".join(parts) if parts else "")
+
+
 def load_trace(path: Path) -> tuple[list[GnssFix], ReadStats]:
     path = Path(path)
     if not path.is_file():
@@ -60,7 +67,8 @@ def load_trace(path: Path) -> tuple[list[GnssFix], ReadStats]:
     except OSError as exc:
         raise VveError(f"GNSS trace {path}: {exc}") from None
     if len(fixes) < 2:
-        raise VveError(f"GNSS trace {path}: {len(fixes)} usable fixes (need 2 or more); reader counts: {stats}")
+        raise VveError(f"GNSS trace {path}: {len(fixes)} usable fixes (need 2 or more); "
+                       f"the reader saw {describe_read_stats(stats)}")
     return fill_motion(utc_fixes(fixes)), stats
 
 

@@ -13,6 +13,7 @@ import json
 import sys
 import time
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ import numpy as np
 
 from ecu.learning.model_card import write_model_card
 from ecu.learning.tasks import check_spaces, make_env, resolve_task
+from runtime.output_dir import check_output_file
 
 
 # The environments' keyword that switches the CBF-QP layer beneath the policy off (``make(id, cbf=False)``).
@@ -33,7 +35,8 @@ class EvalOptions:
     episodes: int = 200
     seed0: int = 10_000
     cbf: bool = True
-    out: Path | None = None          # results JSON (default: eval_cbf.json / eval_no_cbf.json by the weights)
+    out: Path | None = None          # results JSON (default: runs/eval-TASK-TIME/eval_[no_]cbf.json)
+    replace: bool = False            # overwrite an existing ``out``
     max_steps: int = 100_000         # per episode, in case the environment has no time limit
     timing: bool = True              # measure numpy and torch time per decision on the episodes' observations
     update_card: bool = False        # add the summary to the model card beside the weights
@@ -49,6 +52,12 @@ class EvalOptions:
             raise ValueError(f"max_steps must be > 0, got {self.max_steps}")
 
 
+def default_out(task: str, layer: str) -> Path:
+    """A new results file under ``runs/`` (never beside the weights: shipped ones are tracked files)."""
+    name = task.replace("/", "_").replace(":", "_")
+    return Path("runs") / f"eval-{name}-{datetime.now():%Y%m%d-%H%M%S}" / f"eval_{layer}.json"
+
+
 def evaluate(opts: EvalOptions) -> dict[str, Any]:
     """Run the episodes; write and return the results (``summary``, per-episode rows, inference time)."""
     from ecu.learning.agents import NumpyPolicy, inference_times
@@ -56,6 +65,8 @@ def evaluate(opts: EvalOptions) -> dict[str, Any]:
     weights = Path(opts.weights)
     policy = NumpyPolicy.load(weights)
     layer = "cbf" if opts.cbf else "no_cbf"
+    out = Path(opts.out) if opts.out is not None else default_out(opts.task, layer)
+    check_output_file(out, opts.replace)  # before the episodes run, not after
     env_kwargs = {} if opts.cbf else {opts.layer_keyword: False}
     env = make_env(opts.task, **env_kwargs)
     rows: list[dict[str, Any]] = []
@@ -98,7 +109,6 @@ def evaluate(opts: EvalOptions) -> dict[str, Any]:
         "inference": inference_times(policy, np.stack(seen)) if opts.timing and seen else None,
         "episodes": rows,
     }
-    out = Path(opts.out) if opts.out is not None else weights.parent / f"eval_{layer}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")
     results["path"] = str(out)

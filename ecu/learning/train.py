@@ -34,6 +34,7 @@ import numpy as np
 from ecu.learning.evaluate import EvalOptions, evaluate
 from ecu.learning.model_card import write_model_card
 from ecu.learning.tasks import check_spaces, make_env, resolve_task
+from runtime.output_dir import check_output_dir, make_output_dir
 
 CURVES = {"reward": "reward.png", "episode_steps": "episode_steps.png", "loss": "loss.png", "mean_q": "mean_q.png"}
 EPISODE_FIELDS = ["episode", "end_step", "reward", "steps", "loss_mean", "mean_q", "epsilon", "success",
@@ -47,6 +48,7 @@ class TrainOptions:
     seed: int
     steps: int = 300_000
     out: Path | None = None
+    replace: bool = False               # ``out`` holds an earlier training run: remove it first
     preset: str = "ddqn"
     overrides: Mapping[str, Any] = field(default_factory=dict)   # AgentConfig fields
     # settings of the training environment (gymnasium.make keywords, e.g. a shorter time limit as
@@ -126,11 +128,12 @@ def train(opts: TrainOptions) -> TrainResult:
     config = agent_config(opts.preset, opts.overrides)
     env_id = resolve_task(opts.task)
     out = Path(opts.out) if opts.out is not None else default_out(opts.task, opts.preset, opts.seed)
+    check_output_dir(out, "training run", opts.replace)
     seed_everything(opts.seed)
     env = make_env(opts.task, **dict(opts.env_kwargs))
     try:
         obs_shape, n_actions = check_spaces(env)
-        out.mkdir(parents=True, exist_ok=True)
+        make_output_dir(out, "training run", opts.replace)
         (out / "checkpoints").mkdir(exist_ok=True)
         rng = np.random.default_rng(opts.seed)
         agent = DQNAgent(obs_shape, n_actions, config, opts.seed)
