@@ -88,7 +88,7 @@ def impairment_from_args(args: argparse.Namespace) -> dict:
     """The ``--delay/--jitter/--loss/--duplicate/--reorder`` options, per link, for the run's config."""
     if not any((args.delay, args.jitter, args.loss, args.duplicate, args.reorder, args.preserve_order)):
         return {}
-    from transport.impairment import impairments_to_dict, parse_impairment_options
+    from transport.impairment_options import impairments_to_dict, parse_impairment_options
     return impairments_to_dict(parse_impairment_options(
         delay=args.delay, jitter=args.jitter, loss=args.loss, duplicate=args.duplicate,
         reorder=args.reorder, preserve_order=args.preserve_order))

@@ -137,6 +137,91 @@ def _split_lines(data: bytes) -> list[bytes]:
 _DATE_TIME = re.compile(r"^(\d{4})/(\d{1,2})/(\d{1,2})$")
 
 
+@dataclass
+class _PosState:
+    """What the column header of a ``.pos`` file said, and the first epoch's date or GPS week."""
+
+    names: list[str] | None = None
+    time_base: TimeBase = TimeBase.GPST_TIME_OF_DAY
+    ecef: bool = False
+    day0: _dt.date | None = None
+    week0: int | None = None
+
+
+def _read_pos_header(line: str, state: _PosState) -> None:
+    """Take the time system, position format and column names from a ``%`` column-header line."""
+    tokens = line[1:].split()
+    if tokens and tokens[0] in ("GPST", "UTC", "JST") and len(tokens) >= 5:
+        state.names = tokens
+        state.time_base = TimeBase.GPST_TIME_OF_DAY if tokens[0] == "GPST" else TimeBase.UTC_TIME_OF_DAY
+        state.ecef = tokens[1].startswith("x-ecef")
+
+
+def _pos_epoch_time(tokens: list[str], state: _PosState) -> tuple[float, TimeBase]:
+    """The epoch's time and time base from its first two columns; ValueError if they are damaged."""
+    date_match = _DATE_TIME.match(tokens[0])
+    if date_match:
+        date = _dt.date(*(int(g) for g in date_match.groups()))
+        hh, mm, ss = tokens[1].split(":")
+        tod = int(hh) * 3600.0 + int(mm) * 60.0 + float(ss)
+        if not (0 <= int(hh) < 24 and 0 <= int(mm) < 60 and 0.0 <= float(ss) < 61.0):
+            raise ValueError("time out of range")
+        state.day0 = state.day0 or date
+        t = (date - state.day0).days * SECONDS_PER_DAY + tod
+        tb = state.time_base
+    else:
+        week, tow = int(tokens[0]), float(tokens[1])
+        if not 0.0 <= tow < SECONDS_PER_WEEK:
+            raise ValueError("time of week out of range")
+        state.week0 = week if state.week0 is None else state.week0
+        t = (week - state.week0) * SECONDS_PER_WEEK + tow
+        tb = TimeBase.GPST_TIME_OF_WEEK
+    return t, tb
+
+
+def _pos_line_to_fix(line: str, number: int, state: _PosState, stats: ReadStats) -> GnssFix | None:
+    """The fix of one ``.pos`` data line, or None (counted in ``stats``) if it has none."""
+    names = state.names
+    tokens = line.split()
+    # The time label names two data columns (date and time, or week and time of week).
+    if (names is not None and len(tokens) != len(names) + 1) or len(tokens) < 7:
+        stats.bad_fields += 1
+        return None
+    try:
+        values = [float(tok) for tok in tokens[2:]]
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("non-finite value")
+        q = int(tokens[5])
+        t, tb = _pos_epoch_time(tokens, state)
+    except ValueError:
+        stats.bad_fields += 1
+        return None
+    quality = QUALITY_OF_RTKLIB_Q.get(q)
+    if quality is None:
+        if q == 0:  # RTKLIB writes Q=0 for epochs without a solution
+            stats.no_position += 1
+        else:
+            stats.bad_fields += 1
+        return None
+    if state.ecef:
+        import pymap3d  # only ECEF solution files need it here
+
+        lat, lon, height = pymap3d.ecef2geodetic(values[0], values[1], values[2])
+        lat, lon, height = float(lat), float(lon), float(height)
+    else:
+        lat, lon, height = values[0], values[1], values[2]
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        stats.bad_fields += 1
+        return None
+    speed = course = None
+    if names is not None and "vn(m/s)" in names and "ve(m/s)" in names:
+        vn = values[names.index("vn(m/s)") - 1]
+        ve = values[names.index("ve(m/s)") - 1]
+        speed = math.hypot(vn, ve)
+        course = math.degrees(math.atan2(ve, vn)) % 360.0
+    return GnssFix(t, lat, lon, height, quality, speed, course, None, number, tb)
+
+
 def read_rtklib_pos(path: str | Path) -> tuple[list[GnssFix], ReadStats]:
     """Fixes of an RTKLIB ``.pos`` solution; ``index`` is the 0-based line.
 
@@ -147,11 +232,7 @@ def read_rtklib_pos(path: str | Path) -> tuple[list[GnssFix], ReadStats]:
     """
     stats = ReadStats()
     fixes: list[GnssFix] = []
-    names: list[str] | None = None
-    time_base = TimeBase.GPST_TIME_OF_DAY
-    ecef = False
-    day0: _dt.date | None = None
-    week0: int | None = None
+    state = _PosState()
     for number, raw in enumerate(_split_lines(Path(path).read_bytes())):
         stats.lines += 1
         try:
@@ -164,66 +245,11 @@ def read_rtklib_pos(path: str | Path) -> tuple[list[GnssFix], ReadStats]:
             continue
         if line.startswith("%"):
             stats.comments += 1
-            tokens = line[1:].split()
-            if tokens and tokens[0] in ("GPST", "UTC", "JST") and len(tokens) >= 5:
-                names = tokens
-                time_base = TimeBase.GPST_TIME_OF_DAY if tokens[0] == "GPST" else TimeBase.UTC_TIME_OF_DAY
-                ecef = tokens[1].startswith("x-ecef")
+            _read_pos_header(line, state)
             continue
-        tokens = line.split()
-        # The time label names two data columns (date and time, or week and time of week).
-        if (names is not None and len(tokens) != len(names) + 1) or len(tokens) < 7:
-            stats.bad_fields += 1
-            continue
-        try:
-            values = [float(tok) for tok in tokens[2:]]
-            if not all(math.isfinite(v) for v in values):
-                raise ValueError("non-finite value")
-            q = int(tokens[5])
-            date_match = _DATE_TIME.match(tokens[0])
-            if date_match:
-                date = _dt.date(*(int(g) for g in date_match.groups()))
-                hh, mm, ss = tokens[1].split(":")
-                tod = int(hh) * 3600.0 + int(mm) * 60.0 + float(ss)
-                if not (0 <= int(hh) < 24 and 0 <= int(mm) < 60 and 0.0 <= float(ss) < 61.0):
-                    raise ValueError("time out of range")
-                day0 = day0 or date
-                t = (date - day0).days * SECONDS_PER_DAY + tod
-                tb = time_base
-            else:
-                week, tow = int(tokens[0]), float(tokens[1])
-                if not 0.0 <= tow < SECONDS_PER_WEEK:
-                    raise ValueError("time of week out of range")
-                week0 = week if week0 is None else week0
-                t = (week - week0) * SECONDS_PER_WEEK + tow
-                tb = TimeBase.GPST_TIME_OF_WEEK
-        except ValueError:
-            stats.bad_fields += 1
-            continue
-        quality = QUALITY_OF_RTKLIB_Q.get(q)
-        if quality is None:
-            if q == 0:  # RTKLIB writes Q=0 for epochs without a solution
-                stats.no_position += 1
-            else:
-                stats.bad_fields += 1
-            continue
-        if ecef:
-            import pymap3d  # only ECEF solution files need it here
-
-            lat, lon, height = pymap3d.ecef2geodetic(values[0], values[1], values[2])
-            lat, lon, height = float(lat), float(lon), float(height)
-        else:
-            lat, lon, height = values[0], values[1], values[2]
-        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-            stats.bad_fields += 1
-            continue
-        speed = course = None
-        if names is not None and "vn(m/s)" in names and "ve(m/s)" in names:
-            vn = values[names.index("vn(m/s)") - 1]
-            ve = values[names.index("ve(m/s)") - 1]
-            speed = math.hypot(vn, ve)
-            course = math.degrees(math.atan2(ve, vn)) % 360.0
-        fixes.append(GnssFix(t, lat, lon, height, quality, speed, course, None, number, tb))
+        fix = _pos_line_to_fix(line, number, state, stats)
+        if fix is not None:
+            fixes.append(fix)
     stats.fixes = len(fixes)
     return fixes, stats
 

@@ -33,6 +33,10 @@ the link name>)`` (never Python's per-process ``hash()``). Every submitted messa
 same fixed row of uniforms whatever happens to it, so the n-th message of a link always sees the
 same draws: with one seed, raising ``loss_prob`` drops a superset of the messages and leaves the
 delays of the rest unchanged (common random numbers across a sweep).
+
+The jitter distributions and the Gilbert-Elliott model are in :mod:`transport.impairment_models`;
+the link table, the command-line options and the ``config.json`` form in
+:mod:`transport.impairment_options`.
 """
 from __future__ import annotations
 
@@ -40,243 +44,23 @@ import hashlib
 import heapq
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Generic, Iterable, Mapping, TypeVar
+from typing import Any, Callable, Generic, Mapping, TypeVar
 
 import numpy as np
-from scipy.special import ndtri
 
-__all__ = [
-    "DEFAULT_REORDER_DELAY_S", "GilbertElliott", "ImpairedSender", "ImpairmentSpec", "JITTER_KINDS",
-    "Jitter", "LINK_MESSAGES", "LINKS", "LinkImpairment", "build_link_impairments",
-    "impairments_from_dict", "impairments_to_dict", "link_name", "parse_impairment_options",
-]
+from transport.impairment_models import MAX_DELAY_S, GilbertElliott, Jitter, check_number, check_probability
+
+__all__ = ["DEFAULT_REORDER_DELAY_S", "ImpairedSender", "ImpairmentSpec", "LinkImpairment"]
 
 T = TypeVar("T")
 
-# "<sender>-<receiver>" -> (sending process, receiving process). The CLI validates names here.
-LINKS: dict[str, tuple[str, str]] = {
-    "ecu-plant": ("ecu", "plant"),     # actuation CAN
-    "plant-ecu": ("plant", "ecu"),     # vehicle state CAN
-    "ecu-world": ("ecu", "world"),     # ego state UDP
-    "world-ecu": ("world", "ecu"),     # object list UDP
-    "gnss-ecu": ("gnss", "ecu"),       # NMEA epochs UDP (VVE: the receiver, or the plant's emulated one)
-    "gnss-world": ("gnss", "world"),
-}
-# What each link carries (DBC message names and datagram names), for help texts and reports.
-LINK_MESSAGES: dict[str, tuple[str, ...]] = {
-    "ecu-plant": ("SteeringCommand", "LongitudinalCommand"),
-    "plant-ecu": ("VehicleDynamics", "VehicleMotion", "WheelSpeeds", "VehiclePosition", "VehicleHeading"),
-    "ecu-world": ("EgoState",),
-    "world-ecu": ("ObjectList",),
-    "gnss-ecu": ("GnssToEcu",),
-    "gnss-world": ("GnssToWorld",),
-}
-
 DEFAULT_REORDER_DELAY_S = 0.02   # two 100 Hz frames: the next message of a 100 Hz stream overtakes
-MAX_DELAY_S = 86_400.0           # any delay or jitter parameter beyond a day is a typo, not a test
-JITTER_KINDS = ("none", "uniform", "normal", "exponential")
-_JITTER_ARITY = {"none": 0, "uniform": 2, "normal": 1, "exponential": 1}
-_JITTER_USAGE = {"none": "none", "uniform": "uniform:LOW_S,HIGH_S", "normal": "normal:STD_S",
-                 "exponential": "exponential:MEAN_S"}
 
 _BLOCK = 1024                    # messages' worth of uniforms drawn at once
 # Columns of the per-message row of uniforms. Fixed, so that message n always sees row n.
 _U_STATE, _U_LOSS, _U_DUP, _U_JIT1, _U_REO1, _U_JIT2, _U_REO2 = range(7)
 _ROW = 7
 _NEVER = -(2 ** 63)
-
-
-def link_name(sender: str, receiver: str) -> str:
-    """The link from process ``sender`` to process ``receiver``; ValueError if the rig has no such link."""
-    name = f"{sender}-{receiver}"
-    if name not in LINKS:
-        raise ValueError(f"no link from {sender!r} to {receiver!r}; the links are {', '.join(LINKS)}")
-    return name
-
-
-def _number(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    x = float(value)
-    if not math.isfinite(x) or x < lo or x > hi or (lo_open and x == lo):
-        interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
-        raise ValueError(f"{name} must be a finite number in {interval}, got {value!r}")
-    return x
-
-
-def _probability(name: str, value: Any) -> float:
-    return _number(name, value, 0.0, 1.0)
-
-
-def _parse_floats(text: str, what: str) -> tuple[float, ...]:
-    parts = [p.strip() for p in text.split(",")]
-    try:
-        return tuple(float(p) for p in parts)
-    except ValueError:
-        raise ValueError(f"{what}: {text!r} is not a comma-separated list of numbers") from None
-
-
-@dataclass(frozen=True)
-class Jitter:
-    """The random part J of a copy's delay ``max(0, delay_s + J)``, in seconds.
-
-    ``none``: J = 0. ``uniform:LOW,HIGH``: J uniform on [LOW, HIGH) (LOW may be negative: delay
-    0.3 with uniform:-0.01,0.01 is 0.3 s +- 10 ms). ``normal:STD``: J ~ N(0, STD^2).
-    ``exponential:MEAN``: J exponential with mean MEAN (only ever adds delay, with a long tail).
-    """
-
-    kind: str = "none"
-    params: tuple[float, ...] = ()
-
-    def __post_init__(self) -> None:
-        if self.kind not in _JITTER_ARITY:
-            raise ValueError(f"jitter kind must be one of {', '.join(JITTER_KINDS)}, got {self.kind!r}")
-        params = tuple(self.params)
-        if len(params) != _JITTER_ARITY[self.kind]:
-            raise ValueError(f"jitter {self.kind} takes {_JITTER_ARITY[self.kind]} parameter(s) "
-                             f"({_JITTER_USAGE[self.kind]}), got {len(params)}: {params!r}")
-        if self.kind == "uniform":
-            lo = _number("jitter uniform LOW_S", params[0], -MAX_DELAY_S, MAX_DELAY_S)
-            hi = _number("jitter uniform HIGH_S", params[1], -MAX_DELAY_S, MAX_DELAY_S)
-            if not lo < hi:
-                raise ValueError(f"jitter uniform needs LOW_S < HIGH_S, got {lo!r}, {hi!r}")
-            params = (lo, hi)
-        elif self.kind == "normal":
-            params = (_number("jitter normal STD_S", params[0], 0.0, MAX_DELAY_S, lo_open=True),)
-        elif self.kind == "exponential":
-            params = (_number("jitter exponential MEAN_S", params[0], 0.0, MAX_DELAY_S, lo_open=True),)
-        object.__setattr__(self, "params", params)
-
-    @classmethod
-    def parse(cls, text: str) -> "Jitter":
-        """``none``, ``uniform:LOW_S,HIGH_S``, ``normal:STD_S`` or ``exponential:MEAN_S``."""
-        kind, sep, rest = text.strip().partition(":")
-        kind = kind.strip().lower()
-        if kind not in _JITTER_ARITY:
-            raise ValueError(f"unknown jitter distribution {kind!r}; use one of "
-                             f"{', '.join(_JITTER_USAGE.values())}")
-        if kind == "none":
-            if sep and rest.strip():
-                raise ValueError(f"jitter none takes no parameters, got {text!r}")
-            return cls()
-        if not sep or not rest.strip():
-            raise ValueError(f"jitter {kind} needs parameters: {_JITTER_USAGE[kind]}")
-        return cls(kind, _parse_floats(rest, f"jitter {kind}"))
-
-    def __str__(self) -> str:
-        if self.kind == "none":
-            return "none"
-        return f"{self.kind}:{','.join(repr(p) for p in self.params)}"
-
-    @property
-    def mean_s(self) -> float:
-        """Mean of J (before the clip at zero total delay)."""
-        if self.kind == "uniform":
-            return 0.5 * (self.params[0] + self.params[1])
-        if self.kind == "exponential":
-            return self.params[0]
-        return 0.0
-
-    @property
-    def std_s(self) -> float:
-        """Standard deviation of J (before the clip at zero total delay)."""
-        if self.kind == "uniform":
-            return (self.params[1] - self.params[0]) / math.sqrt(12.0)
-        if self.kind in ("normal", "exponential"):
-            return self.params[0]
-        return 0.0
-
-    @property
-    def min_s(self) -> float:
-        """Smallest value J takes (-inf for the normal distribution)."""
-        if self.kind == "uniform":
-            return self.params[0]
-        return -math.inf if self.kind == "normal" else 0.0
-
-    def from_uniform(self, u: np.ndarray) -> np.ndarray:
-        """J by inversion of its CDF at ``u`` in [0, 1): one uniform per draw, whatever the kind."""
-        if self.kind == "uniform":
-            lo, hi = self.params
-            return lo + (hi - lo) * u
-        if self.kind == "normal":
-            return self.params[0] * ndtri(u)        # u == 0 gives -inf, clipped to zero delay later
-        if self.kind == "exponential":
-            return -self.params[0] * np.log1p(-u)
-        return np.zeros_like(u)
-
-
-@dataclass(frozen=True)
-class GilbertElliott:
-    """Bursty loss: a good/bad Markov chain stepped once per message, each state with its loss probability.
-
-    With p = ``p_good_to_bad``, r = ``p_bad_to_good``, k = ``loss_in_good``, h = ``loss_in_bad``:
-    the chain is in the bad state a fraction pi_B = p / (p + r) of the messages (pi_G = 1 - pi_B),
-    stays there 1 / r messages on average, and the mean loss is ``pi_G k + pi_B h``. The mean
-    length of a burst (a maximal run of consecutive lost messages) is
-    ``mean_loss / P(a message is lost and the next one is not)``, where
-    ``P = pi_G k ((1-p)(1-k) + p(1-h)) + pi_B h (r(1-k) + (1-r)(1-h))``; for the pure Gilbert
-    model (k = 0, h = 1) this is 1 / r.
-    """
-
-    p_good_to_bad: float
-    p_bad_to_good: float
-    loss_in_good: float = 0.0
-    loss_in_bad: float = 1.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "p_good_to_bad", _probability("p_good_to_bad", self.p_good_to_bad))
-        object.__setattr__(self, "p_bad_to_good", _number("p_bad_to_good", self.p_bad_to_good, 0.0, 1.0,
-                                                          lo_open=True))
-        object.__setattr__(self, "loss_in_good", _probability("loss_in_good", self.loss_in_good))
-        object.__setattr__(self, "loss_in_bad", _probability("loss_in_bad", self.loss_in_bad))
-
-    @classmethod
-    def parse(cls, text: str) -> "GilbertElliott":
-        """``ge:P_GOOD_TO_BAD,P_BAD_TO_GOOD[,LOSS_IN_GOOD,LOSS_IN_BAD]`` (two values: k = 0, h = 1)."""
-        kind, sep, rest = text.strip().partition(":")
-        if kind.strip().lower() != "ge" or not sep:
-            raise ValueError(f"Gilbert-Elliott loss is written ge:P_GOOD_TO_BAD,P_BAD_TO_GOOD"
-                             f"[,LOSS_IN_GOOD,LOSS_IN_BAD], got {text!r}")
-        values = _parse_floats(rest, "Gilbert-Elliott loss")
-        if len(values) not in (2, 4):
-            raise ValueError(f"Gilbert-Elliott loss takes 2 or 4 values (P_GOOD_TO_BAD,P_BAD_TO_GOOD"
-                             f"[,LOSS_IN_GOOD,LOSS_IN_BAD]), got {len(values)}: {text!r}")
-        return cls(*values)
-
-    def __str__(self) -> str:
-        return "ge:" + ",".join(repr(v) for v in (self.p_good_to_bad, self.p_bad_to_good,
-                                                  self.loss_in_good, self.loss_in_bad))
-
-    @property
-    def stationary_bad(self) -> float:
-        """pi_B, the long-run fraction of messages sent in the bad state."""
-        return self.p_good_to_bad / (self.p_good_to_bad + self.p_bad_to_good)
-
-    @property
-    def mean_loss(self) -> float:
-        pb = self.stationary_bad
-        return (1.0 - pb) * self.loss_in_good + pb * self.loss_in_bad
-
-    @property
-    def mean_bad_sojourn(self) -> float:
-        """Mean number of consecutive messages sent in the bad state, 1 / r."""
-        return 1.0 / self.p_bad_to_good
-
-    @property
-    def mean_burst_length(self) -> float:
-        """Mean number of consecutive lost messages (0 without loss, inf if every message is lost)."""
-        p, r, k, h = self.p_good_to_bad, self.p_bad_to_good, self.loss_in_good, self.loss_in_bad
-        pb = self.stationary_bad
-        lost_then_kept = ((1.0 - pb) * k * ((1.0 - p) * (1.0 - k) + p * (1.0 - h))
-                          + pb * h * (r * (1.0 - k) + (1.0 - r) * (1.0 - h)))
-        loss = self.mean_loss
-        if loss == 0.0:
-            return 0.0
-        return loss / lost_then_kept if lost_then_kept > 0.0 else math.inf
-
-    def to_dict(self) -> dict[str, float]:
-        return {"p_good_to_bad": self.p_good_to_bad, "p_bad_to_good": self.p_bad_to_good,
-                "loss_in_good": self.loss_in_good, "loss_in_bad": self.loss_in_bad}
 
 
 _SPEC_KEYS = ("delay_s", "jitter", "loss_prob", "gilbert_elliott", "duplicate_prob", "reorder_prob",
@@ -303,7 +87,7 @@ class ImpairmentSpec:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "delay_s", _number("delay_s", self.delay_s, 0.0, MAX_DELAY_S))
+        set_(self, "delay_s", check_number("delay_s", self.delay_s, 0.0, MAX_DELAY_S))
         if isinstance(self.jitter, str):
             set_(self, "jitter", Jitter.parse(self.jitter))
         elif not isinstance(self.jitter, Jitter):
@@ -313,10 +97,10 @@ class ImpairmentSpec:
         elif self.gilbert_elliott is not None and not isinstance(self.gilbert_elliott, GilbertElliott):
             raise ValueError(f"gilbert_elliott must be a GilbertElliott, its text form or None, "
                              f"got {self.gilbert_elliott!r}")
-        set_(self, "loss_prob", _probability("loss_prob", self.loss_prob))
-        set_(self, "duplicate_prob", _probability("duplicate_prob", self.duplicate_prob))
-        set_(self, "reorder_prob", _probability("reorder_prob", self.reorder_prob))
-        set_(self, "reorder_delay_s", _number("reorder_delay_s", self.reorder_delay_s, 0.0, MAX_DELAY_S))
+        set_(self, "loss_prob", check_probability("loss_prob", self.loss_prob))
+        set_(self, "duplicate_prob", check_probability("duplicate_prob", self.duplicate_prob))
+        set_(self, "reorder_prob", check_probability("reorder_prob", self.reorder_prob))
+        set_(self, "reorder_delay_s", check_number("reorder_delay_s", self.reorder_delay_s, 0.0, MAX_DELAY_S))
         if not isinstance(self.preserve_order, (bool, np.bool_)):
             raise ValueError(f"preserve_order must be true or false, got {self.preserve_order!r}")
         set_(self, "preserve_order", bool(self.preserve_order))
@@ -393,119 +177,6 @@ class ImpairmentSpec:
                 raise ValueError(f"gilbert_elliott: {exc}; the keys are p_good_to_bad, p_bad_to_good, "
                                  "loss_in_good, loss_in_bad") from exc
         return cls(**kw)
-
-
-def impairments_to_dict(specs: Mapping[str, ImpairmentSpec]) -> dict[str, dict[str, Any]]:
-    """``{link: spec.to_dict()}`` for ``config.json``."""
-    return {link: spec.to_dict() for link, spec in specs.items()}
-
-
-def impairments_from_dict(d: Mapping[str, Any]) -> dict[str, ImpairmentSpec]:
-    """Inverse of :func:`impairments_to_dict`; link names are checked against :data:`LINKS`."""
-    out = {}
-    for link, spec in d.items():
-        if link not in LINKS:
-            raise ValueError(f"impairment of unknown link {link!r}; the links are {', '.join(LINKS)}")
-        try:
-            out[link] = ImpairmentSpec.from_dict(spec)
-        except ValueError as exc:
-            raise ValueError(f"impairment of link {link}: {exc}") from exc
-    return out
-
-
-def _split_option(option: str, text: str) -> tuple[str, str]:
-    link, sep, value = str(text).partition("=")
-    link, value = link.strip(), value.strip()
-    if not sep or not value:
-        raise ValueError(f"{option} {text!r}: expected LINK=VALUE, e.g. {option} ecu-plant=...; "
-                         f"the links are {', '.join(LINKS)}")
-    if link not in LINKS:
-        raise ValueError(f"{option} {text!r}: unknown link {link!r}; the links are {', '.join(LINKS)}")
-    return link, value
-
-
-def _option_number(option: str, text: str, value: str) -> float:
-    try:
-        return float(value)
-    except ValueError:
-        raise ValueError(f"{option} {text!r}: {value!r} is not a number") from None
-
-
-def parse_impairment_options(delay: Iterable[str] | None = (), jitter: Iterable[str] | None = (),
-                             loss: Iterable[str] | None = (), duplicate: Iterable[str] | None = (),
-                             reorder: Iterable[str] | None = (),
-                             preserve_order: Iterable[str] | None = ()) -> dict[str, ImpairmentSpec]:
-    """Specs per link from command-line values; a link that no option names is absent (identity).
-
-    ============================  ==============================================================
-    ``--delay LINK=S``            fixed delay in seconds (``ecu-plant=0.3``)
-    ``--jitter LINK=DIST``        ``none``, ``uniform:LOW_S,HIGH_S``, ``normal:STD_S``, ``exponential:MEAN_S``
-    ``--loss LINK=P``             Bernoulli loss probability (``ecu-plant=0.05``)
-    ``--loss LINK=ge:P,R[,K,H]``  Gilbert-Elliott: good->bad, bad->good, loss in good, loss in bad
-    ``--duplicate LINK=P``        duplication probability
-    ``--reorder LINK=P[,HOLD_S]`` reordering probability and hold-back (default 0.02 s)
-    ``--preserve-order LINK``     jitter may not reorder this link
-    ============================  ==============================================================
-
-    Each argument is the list an ``argparse`` ``action="append"`` option collects (None = not
-    given). Every error is a ValueError that names the option and the value given.
-    """
-    fields: dict[str, dict[str, Any]] = {}
-    given: dict[str, list[str]] = {}
-
-    def put(option: str, text: str, link: str, **kw: Any) -> None:
-        try:
-            ImpairmentSpec(**kw)       # each value is checked on its own first, to name its option
-        except ValueError as exc:
-            raise ValueError(f"{option} {text!r}: {exc}") from exc
-        if any(o.split(" ", 1)[0] == option for o in given.get(link, [])):
-            raise ValueError(f"{option} {text!r}: {option} for link {link} is given twice")
-        fields.setdefault(link, {}).update(kw)
-        given.setdefault(link, []).append(f"{option} {text}")
-
-    for text in delay or ():
-        link, value = _split_option("--delay", text)
-        put("--delay", text, link, delay_s=_option_number("--delay", text, value))
-    for text in jitter or ():
-        link, value = _split_option("--jitter", text)
-        try:
-            j = Jitter.parse(value)
-        except ValueError as exc:
-            raise ValueError(f"--jitter {text!r}: {exc}") from exc
-        put("--jitter", text, link, jitter=j)
-    for text in loss or ():
-        link, value = _split_option("--loss", text)
-        if value.lower().startswith("ge"):
-            try:
-                ge = GilbertElliott.parse(value)
-            except ValueError as exc:
-                raise ValueError(f"--loss {text!r}: {exc}") from exc
-            put("--loss", text, link, gilbert_elliott=ge)
-        else:
-            put("--loss", text, link, loss_prob=_option_number("--loss", text, value))
-    for text in duplicate or ():
-        link, value = _split_option("--duplicate", text)
-        put("--duplicate", text, link, duplicate_prob=_option_number("--duplicate", text, value))
-    for text in reorder or ():
-        link, value = _split_option("--reorder", text)
-        prob_text, sep, hold_text = value.partition(",")
-        kw: dict[str, Any] = {"reorder_prob": _option_number("--reorder", text, prob_text.strip())}
-        if sep:
-            kw["reorder_delay_s"] = _option_number("--reorder", text, hold_text.strip())
-        put("--reorder", text, link, **kw)
-    for text in preserve_order or ():
-        link = str(text).strip()
-        if link not in LINKS:
-            raise ValueError(f"--preserve-order {text!r}: unknown link {link!r}; the links are {', '.join(LINKS)}")
-        put("--preserve-order", text, link, preserve_order=True)
-
-    specs = {}
-    for link, kw in fields.items():
-        try:
-            specs[link] = ImpairmentSpec(**kw)
-        except ValueError as exc:
-            raise ValueError(f"{' / '.join(given[link])}: {exc}") from exc
-    return specs
 
 
 def _link_spawn_key(link: str) -> tuple[int, int]:
@@ -689,19 +360,6 @@ class LinkImpairment(Generic[T]):
         return {"submitted": self.submitted, "dropped": self.dropped, "duplicated": self.duplicated,
                 "reordered": self.reordered, "released": self.released, "out_of_order": self.out_of_order,
                 "pending": self.pending()}
-
-
-def build_link_impairments(specs: Mapping[str, ImpairmentSpec], seed: int,
-                           sender: str) -> dict[str, LinkImpairment]:
-    """One :class:`LinkImpairment` per link that process ``sender`` sends on (identity where unspecified)."""
-    unknown = sorted(set(specs) - set(LINKS))
-    if unknown:
-        raise ValueError(f"impairment of unknown link(s) {', '.join(unknown)}; the links are {', '.join(LINKS)}")
-    mine = [link for link, (src, _dst) in LINKS.items() if src == sender]
-    if not mine:
-        senders = sorted({src for src, _dst in LINKS.values()})
-        raise ValueError(f"process {sender!r} sends on no link; the senders are {', '.join(senders)}")
-    return {link: LinkImpairment(specs.get(link, ImpairmentSpec()), seed, link) for link in mine}
 
 
 class ImpairedSender(Generic[T]):

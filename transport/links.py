@@ -19,7 +19,8 @@ import can
 
 from transport import udp_codec
 from transport.can_bus import open_can_bus
-from transport.impairment import LINK_MESSAGES, LINKS, ImpairmentSpec, LinkImpairment
+from transport.impairment import ImpairmentSpec, LinkImpairment
+from transport.impairment_options import LINK_MESSAGES, LINKS
 from transport.can_codec import FrameError, VehicleCanCodec
 from transport.e2e_check import E2EChecker, E2EState
 from transport.udp_link import UdpEndpoint

@@ -6,15 +6,9 @@ which connects over TCP to this server; the server plays the CAN bus and forward
 sends to every *other* client that opened the same channel (a CAN controller does not receive its own
 frames, and neither does a socketcand client).
 
-Protocol subset spoken (ASCII over TCP, one command per ``< ... >``; see docs/can_wire.md):
-
-    server -> client  ``< hi >``                          on connect, sent alone
-    client -> server  ``< open CHANNEL >``                answer ``< ok >`` (any channel name)
-    client -> server  ``< rawmode >``                     answer ``< ok >``; frames flow from here on
-    client -> server  ``< send ID DLC B0 B1 ... >``       ID hex (3 digits standard, 8 extended),
-                                                          DLC 0..8, bytes hex
-    server -> client  ``< frame ID SECONDS.USEC DATA >``  DATA = contiguous uppercase hex
-    client -> server  ``< echo >``                        answer ``< echo >``
+Protocol subset spoken: see :mod:`transport.socketcand_protocol` (framing and parsing) and
+docs/can_wire.md. Bit timing: :mod:`transport.can_bus_timing`; the clients, frames and channels
+(arbitration, bus load): :mod:`transport.can_bus_channel`.
 
 python-can's client reads each handshake answer with a single ``recv(256)`` and compares it exactly,
 so every answer is sent alone, and a client that just switched to raw mode gets no frames for
@@ -46,107 +40,22 @@ import socket
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = [
-    "DEFAULT_BITRATE_BPS",
-    "VirtualCanServer",
-    "can_frame_bit_count",
-    "crc15_can",
-    "main",
-]
+from transport.can_bus_channel import BusChannel, BusClient, BusFrame
+from transport.can_bus_timing import DEFAULT_BITRATE_BPS, arbitration_key, can_frame_bit_count
+from transport.socketcand_protocol import ProtocolError, format_frame, parse_send, take_command
+
+__all__ = ["VirtualCanServer", "main"]
 
 log = logging.getLogger(__name__)
 
-DEFAULT_BITRATE_BPS = 500_000
 DEFAULT_CLIENT_BUFFER_LIMIT = 256 * 1024
 DEFAULT_CLIENT_SOCKET_SNDBUF = 64 * 1024
 DEFAULT_RAWMODE_HOLDOFF_S = 0.02
-MAX_TOKEN_BYTES = 512  # longest legal command is ~60 bytes
 MAX_PENDING_FRAMES = 4096  # per channel, timing model only
 _RECV_SIZE = 65536
-_CRC15_POLY = 0x4599
-_INTERFRAME_SPACE_BITS = 3
-_TAIL_BITS = 10  # CRC delimiter, ACK slot, ACK delimiter, 7 bits end of frame
-
-
-# ---------------------------------------------------------------------------- bit timing
-
-def crc15_can(bits: Sequence[int]) -> int:
-    """CAN CRC-15 (poly 0x4599, init 0) over a sequence of bits, first bit first."""
-    crc = 0
-    for bit in bits:
-        feedback = bit ^ ((crc >> 14) & 1)
-        crc = (crc << 1) & 0x7FFF
-        if feedback:
-            crc ^= _CRC15_POLY
-    return crc
-
-
-def _bits_of(value: int, width: int) -> list[int]:
-    return [(value >> (width - 1 - i)) & 1 for i in range(width)]
-
-
-def can_frame_bit_bounds(dlc: int) -> tuple[int, int]:
-    """Fewest and most bits a standard-id classic CAN data frame of ``dlc`` bytes takes on the bus
-    (no stuff bits / worst-case stuffing, interframe space included): 47 + 8 dlc, plus at most
-    (34 + 8 dlc - 1) // 4 stuff bits (Davis et al. 2007)."""
-    if not 0 <= dlc <= 8:
-        raise ValueError(f"classic CAN carries 0 to 8 data bytes, got {dlc}")
-    base = 47 + 8 * dlc
-    return base, base + (34 + 8 * dlc - 1) // 4
-
-
-def can_frame_bit_count(can_id: int, data: bytes | bytearray, is_extended_id: bool = False,
-                        include_interframe_space: bool = True) -> int:
-    """Number of bits a classic CAN data frame occupies on the bus, stuff bits included.
-
-    Builds the frame's bit stream (SOF, arbitration and control fields, data, CRC-15), counts the
-    stuff bits inserted after every 5 equal bits, and adds CRC delimiter, ACK, end of frame and (by
-    default) the 3-bit interframe space. A standard frame with 8 data bytes takes 111..135 bits.
-    """
-    dlc = len(data)
-    if dlc > 8:
-        raise ValueError(f"classic CAN carries at most 8 data bytes, got {dlc}")
-    if is_extended_id:
-        if not 0 <= can_id <= 0x1FFFFFFF:
-            raise ValueError(f"extended id 0x{can_id:X} out of range")
-        bits = [0] + _bits_of(can_id >> 18, 11) + [1, 1] + _bits_of(can_id & 0x3FFFF, 18) + [0, 0, 0]
-    else:
-        if not 0 <= can_id <= 0x7FF:
-            raise ValueError(f"standard id 0x{can_id:X} out of range")
-        bits = [0] + _bits_of(can_id, 11) + [0, 0, 0]
-    bits += _bits_of(dlc, 4)
-    for byte in data:
-        bits += _bits_of(byte, 8)
-    bits += _bits_of(crc15_can(bits), 15)
-    stuff = 0
-    run_bit = -1
-    run_len = 0
-    for bit in bits:
-        if bit == run_bit:
-            run_len += 1
-        else:
-            run_bit, run_len = bit, 1
-        if run_len == 5:
-            # the stuff bit is the complement and starts the next run
-            stuff += 1
-            run_bit, run_len = 1 - bit, 1
-    total = len(bits) + stuff + _TAIL_BITS
-    if include_interframe_space:
-        total += _INTERFRAME_SPACE_BITS
-    return total
-
-
-def _arbitration_key(can_id: int, is_extended_id: bool) -> int:
-    """Lower key wins arbitration: compares base id, then SRR/IDE (standard beats extended), then
-    the 18 extension bits."""
-    if is_extended_id:
-        return ((can_id >> 18) << 19) | (1 << 18) | (can_id & 0x3FFFF)
-    return can_id << 19
 
 
 def _check_loopback(host: str) -> None:
@@ -160,59 +69,6 @@ def _check_loopback(host: str) -> None:
             raise ValueError(
                 f"host {host!r} resolves to {address}, which is not a loopback address; the rig's "
                 "virtual CAN bus serves loopback only unless allow_non_loopback=True")
-
-
-# ---------------------------------------------------------------------------- state
-
-@dataclass(slots=True)
-class _Frame:
-    can_id: int
-    is_extended_id: bool
-    data: bytes
-    sender: _Client | None
-    arrival: float  # monotonic
-    bits: int
-    key: int = 0
-
-
-@dataclass(eq=False, slots=True)
-class _Client:
-    sock: socket.socket
-    peer: str
-    number: int
-    inbuf: bytearray = field(default_factory=bytearray)
-    outbuf: bytearray = field(default_factory=bytearray)
-    channel: str | None = None
-    raw: bool = False
-    hold_until: float = 0.0
-    want_write: bool = False
-    closed: bool = False
-    frames_in: int = 0
-    frames_out: int = 0
-    frames_dropped: int = 0
-    parse_errors: int = 0
-
-
-@dataclass(eq=False, slots=True)
-class _Channel:
-    name: str
-    created: float
-    members: list[_Client] = field(default_factory=list)
-    frames_in: int = 0
-    frames_out: int = 0
-    frames_dropped: int = 0
-    bits: int = 0
-    window: deque[tuple[float, int]] = field(default_factory=deque)
-    window_bits: int = 0
-    busload_peak: float = 0.0
-    # timing model
-    pending: list[_Frame] = field(default_factory=list)
-    in_flight: _Frame | None = None
-    in_flight_end: float = 0.0
-    bus_free_at: float = 0.0
-    bus_overruns: int = 0
-    max_pending: int = 0
-    max_queue_delay_s: float = 0.0
 
 
 class VirtualCanServer:
@@ -257,15 +113,15 @@ class VirtualCanServer:
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
         self._address: tuple[str, int] | None = None
-        self._clients: dict[int, _Client] = {}
-        self._channels: dict[str, _Channel] = {}
+        self._clients: dict[int, BusClient] = {}
+        self._channels: dict[str, BusChannel] = {}
         self._client_numbers = 0
         self._clients_total = 0
         self._disconnects = 0
         self._parse_errors = 0
         self._internal_errors = 0
         self._started_mono = 0.0
-        self._held: set[_Client] = set()
+        self._held: set[BusClient] = set()
         self._error: BaseException | None = None
         self._wall_offset_value = 0.0
         self._wall_offset_at = -1e9
@@ -354,22 +210,7 @@ class VirtualCanServer:
         with self._lock:
             channels = {}
             for ch in self._channels.values():
-                elapsed = max(now - ch.created, 1e-9)
-                self._trim_window(ch, now)
-                window_s = min(self.busload_window_s, elapsed)
-                entry: dict[str, Any] = {
-                    "clients": len(ch.members),
-                    "frames_in": ch.frames_in,
-                    "frames_out": ch.frames_out,
-                    "frames_dropped": ch.frames_dropped,
-                    "bits": ch.bits,
-                    "busload_mean": ch.bits * self._bit_time_s / elapsed,
-                    "busload_recent": ch.window_bits * self._bit_time_s / window_s,
-                    "busload_peak": ch.busload_peak,
-                }
-                if self.model_timing:
-                    entry.update(bus_overruns=ch.bus_overruns, max_pending=ch.max_pending,
-                                 max_queue_delay_s=ch.max_queue_delay_s)
+                entry = ch.stats(now, self.busload_window_s, self._bit_time_s, self.model_timing)
                 channels[ch.name] = entry
             clients = [{"peer": c.peer, "channel": c.channel, "raw": c.raw,
                         "frames_in": c.frames_in, "frames_out": c.frames_out,
@@ -411,7 +252,7 @@ class VirtualCanServer:
                         except BlockingIOError:
                             pass
                     else:
-                        client: _Client = key.data
+                        client: BusClient = key.data
                         if client.closed:
                             continue
                         try:
@@ -491,7 +332,7 @@ class VirtualCanServer:
                 # client can hold bounded, so the per-client limit below actually applies
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.client_socket_sndbuf)
             self._client_numbers += 1
-            client = _Client(sock=sock, peer=f"{peer[0]}:{peer[1]}", number=self._client_numbers)
+            client = BusClient(sock=sock, peer=f"{peer[0]}:{peer[1]}", number=self._client_numbers)
             with self._lock:
                 self._clients[sock.fileno()] = client
                 self._clients_total += 1
@@ -499,7 +340,7 @@ class VirtualCanServer:
             log.debug("client %d connected from %s", client.number, client.peer)
             self._send_reply(client, b"< hi >")
 
-    def _disconnect(self, client: _Client, reason: str) -> None:
+    def _disconnect(self, client: BusClient, reason: str) -> None:
         if client.closed:
             return
         client.closed = True
@@ -524,7 +365,7 @@ class VirtualCanServer:
             pass
         log.debug("client %d (%s) disconnected: %s", client.number, client.peer, reason)
 
-    def _read(self, client: _Client) -> None:
+    def _read(self, client: BusClient) -> None:
         try:
             chunk = client.sock.recv(_RECV_SIZE)
         except (BlockingIOError, InterruptedError):
@@ -538,39 +379,22 @@ class VirtualCanServer:
         buf = client.inbuf
         buf += chunk
         while buf and not client.closed:
-            start = buf.find(b"<")
-            if start < 0:
-                if buf.strip():
-                    self._parse_error(client, f"data outside < >: {bytes(buf[:60])!r}")
-                buf.clear()
+            errors, token, more = take_command(buf)
+            for why in errors:
+                self._parse_error(client, why)
+            if token is not None:
+                self._handle(client, token)
+            if not more:
                 break
-            if start > 0:
-                if buf[:start].strip():
-                    self._parse_error(client, f"data outside < >: {bytes(buf[:min(start, 60)])!r}")
-                del buf[:start]
-            end = buf.find(b">", 1)
-            nested = buf.find(b"<", 1, end if end >= 0 else len(buf))
-            if nested >= 0:
-                self._parse_error(client, f"unterminated command: {bytes(buf[:min(nested, 60)])!r}")
-                del buf[:nested]
-                continue
-            if end < 0:
-                if len(buf) > MAX_TOKEN_BYTES:
-                    self._parse_error(client, f"command longer than {MAX_TOKEN_BYTES} bytes")
-                    buf.clear()
-                break
-            token = bytes(buf[1:end])
-            del buf[:end + 1]
-            self._handle(client, token)
 
-    def _parse_error(self, client: _Client, why: str) -> None:
+    def _parse_error(self, client: BusClient, why: str) -> None:
         client.parse_errors += 1
         with self._lock:
             self._parse_errors += 1
         if client.parse_errors <= 10:
             log.warning("client %d (%s): skipped malformed input: %s", client.number, client.peer, why)
 
-    def _handle(self, client: _Client, token: bytes) -> None:
+    def _handle(self, client: BusClient, token: bytes) -> None:
         try:
             words = token.decode("ascii").split()
         except UnicodeDecodeError:
@@ -606,48 +430,30 @@ class VirtualCanServer:
                 # mode for an error frame and fail parsing it.
                 self._send_reply(client, b"< error unsupported command >")
 
-    def _open(self, client: _Client, name: str) -> None:
+    def _open(self, client: BusClient, name: str) -> None:
         if not name.isprintable() or len(name) > 64:
             self._parse_error(client, f"bad channel name {name[:64]!r}")
             self._send_reply(client, b"< error bad channel name >")
             return
         with self._lock:
             if name not in self._channels:
-                self._channels[name] = _Channel(name=name, created=time.monotonic())
+                self._channels[name] = BusChannel(name=name, created=time.monotonic())
         client.channel = name
         self._send_reply(client, b"< ok >")
 
-    def _parse_send(self, client: _Client, words: list[str]) -> _Frame | None:
-        if len(words) < 3:
-            self._parse_error(client, f"send needs id and dlc: {' '.join(words)[:60]!r}")
-            return None
-        id_text, dlc_text = words[1], words[2]
+    def _parse_send(self, client: BusClient, words: list[str]) -> BusFrame | None:
         try:
-            can_id = int(id_text, 16)
-            dlc = int(dlc_text, 16)
-            data = bytes(int(b, 16) for b in words[3:])
-        except ValueError:
-            self._parse_error(client, f"bad hex in {' '.join(words)[:60]!r}")
-            return None
-        extended = len(id_text) == 8
-        if (not extended and len(id_text) > 3) or can_id < 0 \
-                or can_id > (0x1FFFFFFF if extended else 0x7FF):
-            self._parse_error(client, f"bad CAN id {id_text!r}")
-            return None
-        if not 0 <= dlc <= 8 or len(data) != dlc or len(dlc_text) > 1:
-            self._parse_error(client, f"dlc {dlc_text!r} does not match {len(data)} data bytes "
-                                      "(classic CAN, at most 8)")
-            return None
-        if any(len(b) > 2 for b in words[3:]):
-            self._parse_error(client, f"data byte out of range in {' '.join(words)[:60]!r}")
+            can_id, extended, data = parse_send(words)
+        except ProtocolError as exc:
+            self._parse_error(client, str(exc))
             return None
         bits = can_frame_bit_count(can_id, data, extended)
-        return _Frame(can_id=can_id, is_extended_id=extended, data=data, sender=client,
-                      arrival=time.monotonic(), bits=bits, key=_arbitration_key(can_id, extended))
+        return BusFrame(can_id=can_id, is_extended_id=extended, data=data, sender=client,
+                        arrival=time.monotonic(), bits=bits, key=arbitration_key(can_id, extended))
 
     # ------------------------------------------------------------------ the bus
 
-    def _on_frame(self, client: _Client, frame: _Frame) -> None:
+    def _on_frame(self, client: BusClient, frame: BusFrame) -> None:
         ch = self._channels[client.channel]  # type: ignore[index]
         client.frames_in += 1
         ch.frames_in += 1
@@ -655,41 +461,14 @@ class VirtualCanServer:
             self._account_bits(ch, frame.arrival, frame.bits)
             self._deliver(ch, frame, time.time())
             return
-        if len(ch.pending) >= MAX_PENDING_FRAMES:
-            ch.bus_overruns += 1
-            ch.frames_dropped += 1
-            return
-        ch.pending.append(frame)
-        ch.max_pending = max(ch.max_pending, len(ch.pending))
-        self._advance_bus(ch, time.monotonic())
+        if ch.enqueue(frame, MAX_PENDING_FRAMES):
+            self._advance_bus(ch, time.monotonic())
 
-    def _advance_bus(self, ch: _Channel, now: float) -> None:
+    def _advance_bus(self, ch: BusChannel, now: float) -> None:
         """Complete transmissions that ended by ``now`` and start the next winner of arbitration."""
-        while True:
-            if ch.in_flight is not None:
-                if ch.in_flight_end > now:
-                    return
-                frame, end = ch.in_flight, ch.in_flight_end
-                ch.in_flight = None
-                ch.bus_free_at = end
-                self._account_bits(ch, end, frame.bits)
-                self._deliver(ch, frame, end + self._wall_offset(now))
-            if not ch.pending:
-                return
-            # frames that were waiting when the bus became free arbitrate; lowest key wins
-            free_at = ch.bus_free_at
-            waiting = [f for f in ch.pending if f.arrival <= free_at]
-            if waiting:
-                winner = min(waiting, key=lambda f: f.key)
-                start = free_at
-            else:
-                first = min(f.arrival for f in ch.pending)
-                winner = min((f for f in ch.pending if f.arrival <= first), key=lambda f: f.key)
-                start = first
-            ch.pending.remove(winner)
-            ch.max_queue_delay_s = max(ch.max_queue_delay_s, start - winner.arrival)
-            ch.in_flight = winner
-            ch.in_flight_end = start + winner.bits * self._bit_time_s
+        for frame, end in ch.transmissions(now, self._bit_time_s):
+            self._account_bits(ch, end, frame.bits)
+            self._deliver(ch, frame, end + self._wall_offset(now))
 
     def _wall_offset(self, now: float) -> float:
         """time.time() - time.monotonic(), refreshed once a second, so that modelled transmission end
@@ -699,28 +478,12 @@ class VirtualCanServer:
             self._wall_offset_at = now
         return self._wall_offset_value
 
-    def _account_bits(self, ch: _Channel, t: float, bits: int) -> None:
+    def _account_bits(self, ch: BusChannel, t: float, bits: int) -> None:
         with self._lock:
-            ch.bits += bits
-            ch.window.append((t, bits))
-            ch.window_bits += bits
-            self._trim_window(ch, t)
-            if t - ch.created >= self.busload_window_s:
-                load = ch.window_bits * self._bit_time_s / self.busload_window_s
-                if load > ch.busload_peak:
-                    ch.busload_peak = load
+            ch.account_bits(t, bits, self.busload_window_s, self._bit_time_s)
 
-    def _trim_window(self, ch: _Channel, now: float) -> None:
-        horizon = now - self.busload_window_s
-        window = ch.window
-        while window and window[0][0] <= horizon:
-            ch.window_bits -= window.popleft()[1]
-
-    def _deliver(self, ch: _Channel, frame: _Frame, wall_time: float) -> None:
-        seconds = int(wall_time)
-        usec = int((wall_time - seconds) * 1e6)
-        can_id = f"{frame.can_id:08X}" if frame.is_extended_id else f"{frame.can_id:03X}"
-        line = f"< frame {can_id} {seconds}.{usec:06d} {frame.data.hex().upper()} >".encode("ascii")
+    def _deliver(self, ch: BusChannel, frame: BusFrame, wall_time: float) -> None:
+        line = format_frame(frame.can_id, frame.is_extended_id, frame.data, wall_time)
         for member in list(ch.members):
             if member is frame.sender or member.closed:
                 continue
@@ -735,11 +498,11 @@ class VirtualCanServer:
 
     # ------------------------------------------------------------------ output
 
-    def _send_reply(self, client: _Client, reply: bytes) -> None:
+    def _send_reply(self, client: BusClient, reply: bytes) -> None:
         client.outbuf += reply
         self._flush(client)
 
-    def _flush(self, client: _Client) -> None:
+    def _flush(self, client: BusClient) -> None:
         if client.closed or not client.outbuf:
             self._set_want_write(client, False)
             return
@@ -755,7 +518,7 @@ class VirtualCanServer:
         del client.outbuf[:sent]
         self._set_want_write(client, bool(client.outbuf))
 
-    def _set_want_write(self, client: _Client, want: bool) -> None:
+    def _set_want_write(self, client: BusClient, want: bool) -> None:
         if client.want_write == want or client.closed or self._selector is None:
             return
         client.want_write = want

@@ -94,8 +94,15 @@ class EgoState:
         return {k: getattr(self, k) for k in self.UNITS}
 
 
-@dataclass(frozen=True)
-class ObjectEntry:
+@dataclass(frozen=True, slots=True)
+class ObjectRecord:
+    """One object of the world's object list, in the map frame: the one definition of the object
+    record. The world's virtual sensor reports it (``virtual_env.sensor``), the ObjectList datagram
+    carries it (:meth:`pack` / :meth:`unpack_from` are the conversion at the wire: ``kind`` as its
+    class code, the floats after the two positions as f32), and the ECU takes it into its
+    ``ecu.interfaces.TrackedObject`` (``TrackedObject.from_record``), which adds the time of
+    validity (on the wire the datagram's sender time, not a field of each object)."""
+
     ENTRY: ClassVar[struct.Struct] = struct.Struct("<IBBHddfffff")
     UNITS: ClassVar[dict] = {"object_id": "", "kind": "unknown/pedestrian/bicyclist/vehicle",
                              "x_m": "m", "y_m": "m", "yaw_rad": "rad", "vx_mps": "m/s",
@@ -120,7 +127,7 @@ class ObjectEntry:
                                self.vx_mps, self.vy_mps, self.length_m, self.width_m)
 
     @classmethod
-    def unpack_from(cls, buf: bytes, offset: int) -> "ObjectEntry":
+    def unpack_from(cls, buf: bytes, offset: int) -> "ObjectRecord":
         oid, code, _, _, x, y, yaw, vx, vy, length, width = cls.ENTRY.unpack_from(buf, offset)
         if code >= len(OBJECT_CLASSES):
             raise DatagramError(f"object {oid}: class code {code} is not one of 0..{len(OBJECT_CLASSES) - 1}")
@@ -141,10 +148,10 @@ class ObjectList:
     RECEIVER: ClassVar[str] = "ecu"
     RATE_HZ: ClassVar[float] = 20.0
     PREFIX: ClassVar[struct.Struct] = struct.Struct("<IHBB")  # list_id, count, part, parts
-    MAX_PER_DATAGRAM: ClassVar[int] = (MAX_DATAGRAM_BYTES - HEADER.size - CRC.size - 8) // ObjectEntry.ENTRY.size
+    MAX_PER_DATAGRAM: ClassVar[int] = (MAX_DATAGRAM_BYTES - HEADER.size - CRC.size - 8) // ObjectRecord.ENTRY.size
 
     list_id: int
-    objects: tuple[ObjectEntry, ...] = field(default_factory=tuple)
+    objects: tuple[ObjectRecord, ...] = field(default_factory=tuple)
     part: int = 0
     parts: int = 1
 
@@ -159,24 +166,24 @@ class ObjectList:
         if len(payload) < cls.PREFIX.size:
             raise DatagramError(f"ObjectList payload is {len(payload)} bytes, shorter than its prefix")
         list_id, count, part, parts = cls.PREFIX.unpack_from(payload, 0)
-        expected = cls.PREFIX.size + count * ObjectEntry.ENTRY.size
+        expected = cls.PREFIX.size + count * ObjectRecord.ENTRY.size
         if len(payload) != expected:
             raise DatagramError(f"ObjectList says {count} objects ({expected} bytes), payload has {len(payload)}")
         if parts == 0 or part >= parts:
             raise DatagramError(f"ObjectList part {part} of {parts} is impossible")
-        objs = tuple(ObjectEntry.unpack_from(payload, cls.PREFIX.size + i * ObjectEntry.ENTRY.size)
+        objs = tuple(ObjectRecord.unpack_from(payload, cls.PREFIX.size + i * ObjectRecord.ENTRY.size)
                      for i in range(count))
         return cls(list_id, objs, part, parts)
 
     @classmethod
-    def split(cls, list_id: int, objects: list[ObjectEntry]) -> list["ObjectList"]:
+    def split(cls, list_id: int, objects: list[ObjectRecord]) -> list["ObjectList"]:
         n = cls.MAX_PER_DATAGRAM
         chunks = [tuple(objects[i:i + n]) for i in range(0, len(objects), n)] or [()]
         return [cls(list_id, c, i, len(chunks)) for i, c in enumerate(chunks)]
 
     def recorded_form(self) -> dict:
         return {"list_id": self.list_id, "part": self.part, "parts": self.parts,
-                "objects": [{k: getattr(o, k) for k in ObjectEntry.UNITS} for o in self.objects]}
+                "objects": [{k: getattr(o, k) for k in ObjectRecord.UNITS} for o in self.objects]}
 
 
 DATAGRAM_TYPES: dict[int, type] = {EgoState.MSG_TYPE: EgoState, ObjectList.MSG_TYPE: ObjectList}
@@ -230,7 +237,7 @@ def json_schema(name: str) -> dict:
         props = {k: _number(u) for k, u in EgoState.UNITS.items()}
     elif name == ObjectList.NAME:
         obj = {"type": "object", "properties": {
-            k: ({"type": "string"} if k == "kind" else _number(u)) for k, u in ObjectEntry.UNITS.items()}}
+            k: ({"type": "string"} if k == "kind" else _number(u)) for k, u in ObjectRecord.UNITS.items()}}
         props = {"list_id": {"type": "integer"}, "part": {"type": "integer"},
                  "parts": {"type": "integer"}, "objects": {"type": "array", "items": obj}}
     else:

@@ -5,7 +5,7 @@ from transport import udp_codec
 from transport.can_codec import VehicleCanCodec
 from transport.gnss_link import GNSS_MESSAGES
 from transport.message_table import message_consumers
-from transport.socketcand_server import DEFAULT_BITRATE_BPS, can_frame_bit_bounds
+from transport.can_bus_timing import DEFAULT_BITRATE_BPS, can_frame_bit_bounds
 
 
 def link_table(reports: dict) -> dict:

@@ -23,7 +23,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from transport.socketcand_server import VirtualCanServer, can_frame_bit_count, crc15_can
+from transport.can_bus_timing import can_frame_bit_count, crc15_can
+from transport.socketcand_server import VirtualCanServer
 
 REPO = Path(__file__).resolve().parents[2]
 LOOPBACK = "127.0.0.1"

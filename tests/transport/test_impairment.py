@@ -18,9 +18,10 @@ from scipy import stats
 
 from transport import udp_codec
 from transport.can_codec import VehicleCanCodec
-from transport.impairment import (DEFAULT_REORDER_DELAY_S, LINK_MESSAGES, LINKS, GilbertElliott, ImpairedSender,
-                                  ImpairmentSpec, Jitter, LinkImpairment, build_link_impairments,
-                                  impairments_from_dict, impairments_to_dict, link_name, parse_impairment_options)
+from transport.impairment import DEFAULT_REORDER_DELAY_S, ImpairedSender, ImpairmentSpec, LinkImpairment
+from transport.impairment_models import GilbertElliott, Jitter
+from transport.impairment_options import (LINK_MESSAGES, LINKS, build_link_impairments, impairments_from_dict,
+                                          impairments_to_dict, link_name, parse_impairment_options)
 
 Z = 4.5
 TICK_NS = 10_000_000

@@ -6,7 +6,7 @@ import pytest
 
 from transport.can_codec import VehicleCanCodec
 from transport.links import CanLinkEnd
-from transport.socketcand_server import can_frame_bit_bounds, can_frame_bit_count
+from transport.can_bus_timing import can_frame_bit_bounds, can_frame_bit_count
 
 
 def test_a_repeated_can_send_puts_n_frames_with_successive_counters_on_the_bus():
