@@ -239,10 +239,7 @@ def _version() -> str:
         return "(not installed)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="rig", description="Vehicle HIL / VVE co-simulation rig")
-    ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    sub = ap.add_subparsers(dest="command", required=True)
+def _add_up_parser(sub) -> None:
     u = sub.add_parser("up", help="run a scenario across the plant, ECU and world processes")
     u.add_argument("--scenario", required=True, help="scenario name (scenarios/NAME.toml) or a .toml path")
     u.add_argument("--out", type=Path, default=None,
@@ -262,6 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--rate-scale", type=_rate_scale, default=1, metavar="N",
                    help="load test: send every periodic CAN frame and datagram N times per cycle (1-100)")
     _add_impairment_options(u)
+    _add_vve_options(u)
+    u.set_defaults(func=_cmd_up)
+
+
+def _add_vve_options(u: argparse.ArgumentParser) -> None:
     v = u.add_argument_group("VVE mode (a recorded GNSS trace plays the real car)")
     v.add_argument("--vve", action="store_true", help="replay --trace as the real vehicle instead of the plant")
     v.add_argument("--trace", type=Path, default=None, help="NMEA log, RTKLIB .pos or u-blox UBX file")
@@ -288,7 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="below this the RTK fix counts as lost (default: the scenario's [vve], else rtk_fixed)")
     v.add_argument("--fix-lost-timeout", type=float, default=None, metavar="S",
                    help="a lost fix puts the ECU in its safe state after S seconds (default: [vve], else 1)")
-    u.set_defaults(func=_cmd_up)
+
+
+def _add_run_set_parsers(sub) -> None:
+    """sweep, scenarios, catalogue and report."""
     w = sub.add_parser("sweep", help="a grid of rig up runs in parallel, with CSV, JSON, plots and a table")
     w.add_argument("--scenario", required=True, help="scenario name (scenarios/NAME.toml) or a .toml path")
     w.add_argument("--out", type=Path, default=None, help="sweep folder (default: a new one under runs/)")
@@ -317,6 +322,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder for the report, new, empty or an earlier report, which is replaced "
                         "(default: RUN_DIR/report)")
     r.set_defaults(func=_cmd_report)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="rig", description="Vehicle HIL / VVE co-simulation rig")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = ap.add_subparsers(dest="command", required=True)
+    _add_up_parser(sub)
+    _add_run_set_parsers(sub)
     _add_learning_parsers(sub)
     return ap
 
