@@ -12,6 +12,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from transport.udp_codec import ObjectRecord
+
 
 @dataclass(frozen=True)
 class EgoState:
@@ -29,7 +31,15 @@ class EgoState:
 
 @dataclass(frozen=True)
 class TrackedObject:
-    """One object of the world's object list, in the map frame, valid at ``t_s``."""
+    """One object of the world's object list, in the map frame, valid at ``t_s``.
+
+    The wire's :class:`transport.udp_codec.ObjectRecord` (the same nine fields, names, units and
+    frame) plus ``t_s``, its time of validity. It is a type of its own for that one difference: the
+    ECU moves every object on to its own time (:meth:`predicted`), so each object carries the time
+    it was valid at, while on the wire that time is the ObjectList datagram's sender time, once per
+    list. :meth:`from_record` is the one conversion (tests/ecu/test_object_record.py keeps the
+    fields of the two in step).
+    """
 
     object_id: int
     kind: str  # "pedestrian", "bicyclist", "vehicle" or "unknown"
@@ -41,6 +51,12 @@ class TrackedObject:
     vy_mps: float
     length_m: float
     width_m: float
+
+    @classmethod
+    def from_record(cls, record: ObjectRecord, t_s: float) -> "TrackedObject":
+        """The object list's ``record`` as a tracked object valid at ``t_s`` (the list's sender time)."""
+        return cls(record.object_id, record.kind, t_s, record.x_m, record.y_m, record.yaw_rad,
+                   record.vx_mps, record.vy_mps, record.length_m, record.width_m)
 
     def predicted(self, t_s: float) -> "TrackedObject":
         """The object moved on at constant velocity to time ``t_s`` (compensates the list's age)."""

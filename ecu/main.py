@@ -91,9 +91,7 @@ class EcuProcess(RigProcess):
         for stale in [k for k in self._parts if k < msg.list_id]:
             del self._parts[stale]
         t_s = header.sender_time_ns / 1e9
-        self.objects = [TrackedObject(o.object_id, o.kind, t_s, o.x_m, o.y_m, o.yaw_rad, o.vx_mps, o.vy_mps,
-                                      o.length_m, o.width_m)
-                        for part in sorted(parts) for o in parts[part].objects]
+        self.objects = [TrackedObject.from_record(o, t_s) for part in sorted(parts) for o in parts[part].objects]
         self.objects_t_s = t_s
 
     def _ego(self, t_s: float) -> EgoState | None:

@@ -79,11 +79,10 @@ class WorldProcess(RigProcess):
             self.record("/events", t_ns, {"source": self.name, "event": "ego_stale" if stale else "ego_fresh",
                                           "detail": {}})
         if res.detections is not None:
-            entries = [udp_codec.ObjectEntry(d.actor_id, d.kind, d.x_m, d.y_m, d.yaw_rad, d.vx_mps, d.vy_mps,
-                                             d.length_m, d.width_m) for d in res.detections]
+            # the sensor's detections are the wire's ObjectRecords; sent as they are
             # --rate-scale N: N whole lists per sensor cycle, each its own list id
             for _ in range(self.rate_scale):
-                for part in udp_codec.ObjectList.split(self.list_id, entries):
+                for part in udp_codec.ObjectList.split(self.list_id, res.detections):
                     self.udp.send(part, t_ns)
                 self.list_id += 1
         for event, detail in res.events:

@@ -28,30 +28,15 @@ are small against a 60 m, 120 deg sensor, this does not arise in practice).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
 from runtime.angles import wrap_angle
+from transport.udp_codec import ObjectRecord
 from virtual_env.geometry import Footprint, footprints_as_array
 
-__all__ = ["Detection", "VirtualSensor"]
-
-
-@dataclass(frozen=True, slots=True)
-class Detection:
-    """One reported object, in the map frame (fields named as in the world's object list)."""
-
-    actor_id: int
-    kind: str
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    vx_mps: float
-    vy_mps: float
-    length_m: float
-    width_m: float
+__all__ = ["VirtualSensor"]
 
 
 class VirtualSensor:
@@ -118,8 +103,10 @@ class VirtualSensor:
         return np.any(self._sees(ego, px, py), axis=1)
 
     def detect(self, ego: Footprint,
-               actors: Sequence[tuple[int, str, Footprint, float, float]]) -> list[Detection]:
-        """Detections of ``actors`` given as ``(actor_id, kind, footprint, vx_mps, vy_mps)``.
+               actors: Sequence[tuple[int, str, Footprint, float, float]]) -> list[ObjectRecord]:
+        """Detections of ``actors`` given as ``(actor_id, kind, footprint, vx_mps, vy_mps)``, as the
+        object list's records (``transport.udp_codec.ObjectRecord``, ``object_id`` = the actor id,
+        map frame), which the world sends as they are.
 
         The output keeps the input order. Draws from the sensor's generator as the module
         docstring says (none at all with the default noise 0 and probability 1).
@@ -140,6 +127,6 @@ class VirtualSensor:
             if noise is not None:
                 x += float(noise[k, 0])
                 y += float(noise[k, 1])
-            out.append(Detection(int(actor_id), str(kind), x, y, f.yaw_rad, float(vx), float(vy),
-                                 f.length_m, f.width_m))
+            out.append(ObjectRecord(int(actor_id), str(kind), x, y, f.yaw_rad, float(vx), float(vy),
+                                    f.length_m, f.width_m))
         return out

@@ -20,10 +20,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.scenario import Scenario
+from transport.udp_codec import ObjectRecord
 from virtual_env.actors import Polyline, ScriptedActor, make_actor
 from virtual_env.geometry import Footprint, footprints_intersect
 from virtual_env.metrics import DiscZone, RunMetrics
-from virtual_env.sensor import Detection, VirtualSensor
+from virtual_env.sensor import VirtualSensor
 
 VRU_KINDS = ("pedestrian", "bicyclist")
 STOPPED_SPEED_MPS = 0.1  # the ego "stopped" (speed_pi's standstill)
@@ -55,7 +56,7 @@ class EgoPose:
 
 @dataclass
 class WorldStep:
-    detections: list[Detection] | None      # None on ticks without a sensor frame
+    detections: list[ObjectRecord] | None   # the object list; None on ticks without a sensor frame
     events: list[tuple[str, dict]] = field(default_factory=list)
     done: bool = False
 

@@ -70,7 +70,14 @@ same object) and no QP is solved. Otherwise the QP solution is saturated to the 
 w is turned back into a steering angle (``steer_from_yaw_rate``; the nominal angle is kept when w
 was not changed). Fallback: if the QP is infeasible, the solver fails or returns a point that
 violates the rows, or an input is not finite, the output is maximum braking (``a_min``) with the
-nominal steering angle, flagged ``fallback = 1``.
+*nominal* steering angle held (clamped to ``steer_max_rad``, 0 if it is not finite), flagged
+``fallback = 1``. This differs from ``hoclf_hocbf_qp``, which holds the *measured* angle: this
+filter's unicycle model has no steering state and it reads no measured steering angle
+(``ecu.controllers.safety_filter``; pinned by tests/ecu/test_safety_filter.py).
+
+What the two safety filters share -- the common parameters (``SafetyFilterParams``), circle covers,
+object selection, input check, acceleration bounds and the fallback command -- is defined once in
+``ecu.controllers.safety_filter``.
 
 Tuning (defaults). alpha_1 = alpha_2 = 1.5 1/s, margin_m = 0.3 m. Against a bicyclist
 (1.8 m x 0.6 m, 5 m/s) crossing at right angles in front of the ego approaching at 10 m/s, the
@@ -117,72 +124,40 @@ import osqp
 import scipy.sparse as sp
 
 from ecu.actuation import steer_from_yaw_rate, yaw_rate_from_steer
-from ecu.controllers import check_finite_fields, params_from_dict
+from ecu.controllers import params_from_dict
+from ecu.controllers.safety_filter import (ROW_NORM_EPS, STATUS_BAD_INPUT, STATUS_NO_QP, STATUS_UNSATISFIABLE_ROW,
+                                           QpSafetyFilter, SafetyFilterParams, circle_cover, object_circle_covers)
 from ecu.interfaces import EgoState, MotionCommand, TrackedObject
 
-_STATUS_NO_QP = 0.0
-_STATUS_BAD_INPUT = -1.0
-_STATUS_UNSATISFIABLE_ROW = -2.0
 _STATUS_EXACT_INFEASIBLE = -4.0  # solver "exact": no input meets every row
-_ROW_NORM_EPS = 1e-9
 
 
 @dataclass(frozen=True)
-class HocbfParams:
-    """Configuration of :class:`HocbfSafetyFilter`: geometry, barrier gains, limits, weights, solver."""
+class HocbfParams(SafetyFilterParams):
+    """Configuration of :class:`HocbfSafetyFilter`: the fields both safety filters have
+    (:class:`~ecu.controllers.safety_filter.SafetyFilterParams`: safety distance, gains, geometry,
+    acceleration limits, W_a and the lateral-acceleration weight, OSQP settings) and its own below."""
 
-    # safety requirement
-    min_distance_m: float = 2.0
-    margin_m: float = 0.3
-    # HOCBF gains of psi_1 = h' + alpha_1 h, psi_2 = psi_1' + alpha_2 psi_1 (linear class K)
-    alpha1_1ps: float = 1.5
-    alpha2_1ps: float = 1.5
     # T_p: each object circle is swept along its constant-velocity path for this long (0: plain circles)
     path_horizon_s: float = 0.0
-    # geometry
-    ego_length_m: float = 4.8
-    ego_width_m: float = 1.9
-    ego_circles: int = 3
-    max_object_circles: int = 3
-    max_objects: int = 10
-    max_range_m: float = 100.0  # objects whose circle-cover distance is beyond this are ignored
-    # vehicle and input limits
+    # vehicle and steering limits (unicycle: the yaw rate bound and w <-> steering angle)
     wheelbase_m: float = 4.0
     steer_max_rad: float = 0.7
     friction_coeff: float = 0.9
     gravity_mps2: float = 9.81
-    accel_min_mps2: float = -8.0
-    accel_max_mps2: float = 3.0
     steer_min_speed_mps: float = 0.5  # speed floor of the yaw rate -> steering conversion
-    # cost
-    weight_accel: float = 1.0
+    # cost: W_w = weight_yaw_rate + weight_lat_accel v^2
     weight_yaw_rate: float = 1.0
-    weight_lat_accel: float = 10.0
-    # solver
-    # ADMM tolerances; polishing then returns the exact active-set solution (1e-5 and below let
-    # some near-degenerate ticks of the crossing scenario run into max_iter)
-    eps_abs: float = 1e-4
-    eps_rel: float = 1e-4
-    max_iter: int = 1000  # bounds the worst case (about 1 ms); MAX_ITER_REACHED -> fallback
-    feasibility_tol: float = 1e-3  # accepted violation of a unit-norm row [m/s^2-like units]
-    # "osqp" (ADMM, warm-started, data updated in place) or "exact" (ecu.controllers.qp2d: the
-    # projection onto the constraint polygon, no iterations: no tail in the solve time)
+    # solver: "osqp" (ADMM, warm-started, data updated in place) or "exact" (ecu.controllers.qp2d:
+    # the projection onto the constraint polygon, no iterations: no tail in the solve time)
     solver: str = "exact"
     # the exact solver's implementation: "c" (qp2d.c, compiled once), "numpy", or "auto" (c when
     # it can be compiled here, else numpy with a warning); both give the same solution
     exact_backend: str = "auto"
 
     def __post_init__(self) -> None:
-        check_finite_fields(
-            self,
-            positive=("alpha1_1ps", "alpha2_1ps", "ego_length_m", "ego_width_m", "ego_circles",
-                      "max_object_circles", "max_objects", "max_range_m", "wheelbase_m", "steer_max_rad",
-                      "friction_coeff", "gravity_mps2", "accel_max_mps2", "steer_min_speed_mps",
-                      "weight_accel", "eps_abs", "max_iter", "feasibility_tol"),
-            non_negative=("min_distance_m", "margin_m", "path_horizon_s", "weight_yaw_rate",
-                          "weight_lat_accel", "eps_rel"))
-        if self.accel_min_mps2 >= 0.0:
-            raise ValueError("HocbfParams.accel_min_mps2 must be < 0")
+        self._check(positive=("wheelbase_m", "steer_max_rad", "friction_coeff", "gravity_mps2", "steer_min_speed_mps"),
+                    non_negative=("path_horizon_s", "weight_yaw_rate"))
         if self.steer_max_rad >= math.pi / 2:
             raise ValueError("HocbfParams.steer_max_rad must be < pi/2")
         if self.solver not in ("osqp", "exact"):
@@ -191,56 +166,6 @@ class HocbfParams:
             raise ValueError(f"HocbfParams.exact_backend must be 'auto', 'c' or 'numpy', got {self.exact_backend!r}")
         if self.weight_yaw_rate == 0.0 and self.weight_lat_accel == 0.0:
             raise ValueError("HocbfParams: weight_yaw_rate and weight_lat_accel must not both be 0")
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any] | None) -> "HocbfParams":
-        return params_from_dict(cls, values)
-
-
-def circle_cover(length_m: float, width_m: float, n: int) -> tuple[np.ndarray, float]:
-    """Offsets (n,) along the long axis and radius of n equal circles covering a rectangle.
-
-    ``length_m`` is the side the circles are spread along (it should be the longer one).
-    """
-    seg = length_m / n
-    offsets = -0.5 * length_m + (np.arange(n) + 0.5) * seg
-    return offsets, math.hypot(0.5 * seg, 0.5 * width_m)
-
-
-def select_nearest_objects(ego: EgoState, objects: Sequence[TrackedObject], ego_length_m: float,
-                           ego_width_m: float, max_range_m: float, max_objects: int) -> list[TrackedObject]:
-    """Objects predicted to ``ego.t_s`` whose gap to the ego (centre distance less both half
-    diagonals) is at most ``max_range_m``, the nearest ``max_objects`` first."""
-    half_diag_ego = 0.5 * math.hypot(ego_length_m, ego_width_m)
-    ranked = []
-    for obj in objects:
-        o = obj.predicted(ego.t_s)
-        gap = math.hypot(o.x_m - ego.x_m, o.y_m - ego.y_m) - half_diag_ego - 0.5 * math.hypot(o.length_m, o.width_m)
-        if gap <= max_range_m:
-            ranked.append((gap, o))
-    ranked.sort(key=lambda item: item[0])
-    return [o for _, o in ranked[:max_objects]]
-
-
-def object_circle_covers(objects: Sequence[TrackedObject], max_object_circles: int) -> tuple[np.ndarray, ...]:
-    """Circle covers of ``objects``: centres (M, 2), velocities (M, 2), radii (M,) and object
-    index (M,) of all M object circles, each object covered along its longer side by
-    n_o = clamp(ceil(long / short), 1, ``max_object_circles``) circles (:func:`circle_cover`)."""
-    centres, vels, radii, index = [], [], [], []
-    for i, o in enumerate(objects):
-        long_m, short_m, axis_yaw = o.length_m, o.width_m, o.yaw_rad
-        if short_m > long_m:
-            long_m, short_m, axis_yaw = short_m, long_m, axis_yaw + 0.5 * math.pi
-        n_o = min(max_object_circles, max(1, math.ceil(long_m / max(short_m, 1e-6) - 1e-9)))
-        offsets, r_o = circle_cover(long_m, short_m, n_o)
-        cx, cy = math.cos(axis_yaw), math.sin(axis_yaw)
-        for off in offsets:
-            centres.append((o.x_m + off * cx, o.y_m + off * cy))
-            vels.append((o.vx_mps, o.vy_mps))
-            radii.append(r_o)
-            index.append(i)
-    return (np.array(centres, dtype=float).reshape(-1, 2), np.array(vels, dtype=float).reshape(-1, 2),
-            np.array(radii, dtype=float), np.array(index, dtype=int))
 
 
 @dataclass(frozen=True)
@@ -260,11 +185,12 @@ class BarrierRows:
     n_objects: int
 
 
-class HocbfSafetyFilter:
+class HocbfSafetyFilter(QpSafetyFilter):
     """HOCBF-QP safety filter solved with OSQP (see the module docstring for the formulation)."""
 
     def __init__(self, params: HocbfParams | Mapping[str, Any] | None = None) -> None:
         self.params = p = HocbfParams.from_dict(params)
+        self.steer_max_rad = p.steer_max_rad
         self._ego_offsets, self._ego_radius = circle_cover(p.ego_length_m, p.ego_width_m, p.ego_circles)
         self._rows_per_object = p.ego_circles * p.max_object_circles
         self.n_rows = 2 + p.max_objects * self._rows_per_object
@@ -320,7 +246,8 @@ class HocbfSafetyFilter:
         w_max = v * math.tan(p.steer_max_rad) / p.wheelbase_m
         if v > 0.0:
             w_max = min(w_max, p.friction_coeff * p.gravity_mps2 / v)
-        return np.array([p.accel_min_mps2, -w_max]), np.array([p.accel_max_mps2, w_max])
+        a_min, a_max = self.accel_bounds()
+        return np.array([a_min, -w_max]), np.array([a_max, w_max])
 
     def weights(self, speed_mps: float) -> np.ndarray:
         """Cost weights (2,) [W_a, W_w] at ``speed_mps``."""
@@ -336,11 +263,6 @@ class HocbfSafetyFilter:
         w = self.weights(speed_mps)
         scale = np.array([1.0, math.sqrt(w[1] / w[0])])
         return np.full(2, 2.0 * w[0]), -2.0 * w[0] * scale * u_nom, scale
-
-    def select_objects(self, ego: EgoState, objects: Sequence[TrackedObject]) -> list[TrackedObject]:
-        """Objects predicted to ``ego.t_s``, within ``max_range_m``, nearest ``max_objects`` first."""
-        p = self.params
-        return select_nearest_objects(ego, objects, p.ego_length_m, p.ego_width_m, p.max_range_m, p.max_objects)
 
     def object_circles(self, objects: Sequence[TrackedObject]) -> tuple[np.ndarray, ...]:
         """Circle covers of ``objects`` (see :func:`object_circle_covers`)."""
@@ -404,7 +326,7 @@ class HocbfSafetyFilter:
         self._l[:2], self._u[:2] = lo * scale, hi * scale
         Gz = rows.G / scale
         norm = np.hypot(Gz[:, 0], Gz[:, 1])
-        use = norm > _ROW_NORM_EPS
+        use = norm > ROW_NORM_EPS
         G = Gz[use] / norm[use, None]
         b = rows.b[use] / norm[use]
         k = len(b)
@@ -418,19 +340,13 @@ class HocbfSafetyFilter:
                objects: Sequence[TrackedObject]) -> tuple[MotionCommand, dict]:
         p = self.params
         v = ego.speed_mps
-        debug = {"intervened": 0.0, "fallback": 0.0, "qp_status": _STATUS_NO_QP, "n_objects": 0.0,
+        debug = {"intervened": 0.0, "fallback": 0.0, "qp_status": STATUS_NO_QP, "n_objects": 0.0,
                  "n_constraints": 0.0, "n_active": 0.0, "min_h_m2": p.max_range_m ** 2,
                  "min_distance_est_m": p.max_range_m, "solve_time_us": 0.0, "yaw_rate_nom_radps": 0.0,
                  "yaw_rate_cmd_radps": 0.0, "yaw_rate_max_radps": 0.0,
                  "accel_mps2": nominal.accel_mps2, "steer_rad": nominal.steer_rad}
-        ego_vals = (ego.t_s, ego.x_m, ego.y_m, ego.yaw_rad, v, ego.yaw_rate_radps)
-        if not all(math.isfinite(x) for x in ego_vals) or not math.isfinite(nominal.accel_mps2) \
-                or not math.isfinite(nominal.steer_rad):
-            return self._fallback(nominal, debug, _STATUS_BAD_INPUT)
-        for o in objects:
-            if not all(math.isfinite(x) for x in (o.t_s, o.x_m, o.y_m, o.yaw_rad, o.vx_mps, o.vy_mps,
-                                                   o.length_m, o.width_m)):
-                return self._fallback(nominal, debug, _STATUS_BAD_INPUT)
+        if not self.inputs_finite(ego, nominal, objects):
+            return self._fallback(nominal, debug, STATUS_BAD_INPUT)
         selected = self.select_objects(ego, objects)
         rows = self.barrier_rows(ego, selected)
         lo, hi = self.input_bounds(v)
@@ -446,8 +362,8 @@ class HocbfSafetyFilter:
 
         debug["intervened"] = 1.0
         norm = np.hypot(rows.G[:, 0], rows.G[:, 1])
-        if np.any((norm <= _ROW_NORM_EPS) & (rows.b > 0.0)):
-            return self._fallback(nominal, debug, _STATUS_UNSATISFIABLE_ROW)
+        if np.any((norm <= ROW_NORM_EPS) & (rows.b > 0.0)):
+            return self._fallback(nominal, debug, STATUS_UNSATISFIABLE_ROW)
         Px, q, scale = self.cost(v, u_nom)
         if p.solver == "exact":
             return self._finish_exact(rows, lo, hi, scale, u_nom, w_nom, v, nominal, debug)
@@ -482,7 +398,7 @@ class HocbfSafetyFilter:
         p = self.params
         if self._exact_qp is not None:  # the same steps, compiled (qp2d.c qp2d_filter_solve)
             t0 = time.perf_counter()
-            res, out = self._exact_qp.solve(rows.G, rows.b, scale, lo, hi, u_nom, _ROW_NORM_EPS, p.feasibility_tol)
+            res, out = self._exact_qp.solve(rows.G, rows.b, scale, lo, hi, u_nom, ROW_NORM_EPS, p.feasibility_tol)
             debug["solve_time_us"] = (time.perf_counter() - t0) * 1e6
             debug["qp_candidates"] = float(res if res >= 0 else -res - 1)
             if res < 0 or not out[3] >= -p.feasibility_tol:
@@ -493,7 +409,7 @@ class HocbfSafetyFilter:
         from ecu.controllers.qp2d import project_onto_polygon
         Gz = rows.G / scale
         norm = np.hypot(Gz[:, 0], Gz[:, 1])
-        use = norm > _ROW_NORM_EPS
+        use = norm > ROW_NORM_EPS
         G, b = Gz[use] / norm[use, None], rows.b[use] / norm[use]
         lo_z, hi_z = lo * scale, hi * scale
         A = np.vstack((G, [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]))
@@ -523,7 +439,7 @@ class HocbfSafetyFilter:
             steer = nominal.steer_rad
         else:
             steer = steer_from_yaw_rate(w_cmd, v, p.wheelbase_m, p.steer_min_speed_mps)
-        steer = min(max(steer, -p.steer_max_rad), p.steer_max_rad)
+        steer = self.clamp_steer(steer)
         debug.update(yaw_rate_cmd_radps=w_cmd, accel_mps2=a_cmd, steer_rad=steer)
         return MotionCommand(a_cmd, steer), debug
 
@@ -533,12 +449,10 @@ class HocbfSafetyFilter:
         return np.column_stack((self._Ax[1:k + 1], self._Ax[k_max + 2:k_max + 2 + k]))
 
     def _fallback(self, nominal: MotionCommand, debug: dict, status: float) -> tuple[MotionCommand, dict]:
-        p = self.params
-        steer = nominal.steer_rad if math.isfinite(nominal.steer_rad) else 0.0
-        steer = min(max(steer, -p.steer_max_rad), p.steer_max_rad)
-        debug.update(intervened=1.0, fallback=1.0, qp_status=status, accel_mps2=p.accel_min_mps2,
-                     steer_rad=steer)
-        return MotionCommand(p.accel_min_mps2, steer), debug
+        """Maximum braking with the *nominal* steering angle held (clamped; 0 if not finite): the
+        unicycle model has no steering state and the filter reads no measured angle
+        (``ecu.controllers.safety_filter``, "Fallback")."""
+        return self.fallback_command(nominal.steer_rad, debug, status)
 
 
 @dataclass(frozen=True)

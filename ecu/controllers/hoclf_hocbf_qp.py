@@ -95,7 +95,13 @@ against the barrier rows. Fallback (safe braking): a non-finite input, a barrier
 within the bounds can satisfy (checked row by row before the solve), an infeasible or failed solve
 (any OSQP status but solved / solved inaccurate: primal infeasible, maximum iterations, ...) or a
 saturated solution that violates a row gives ``MotionCommand(a_min, delta_m)`` (maximum braking,
-steering held at its measured angle), ``fallback = 1``, and is counted (``n_fallbacks``).
+steering held at its *measured* angle ``EgoState.steer_angle_rad``, clamped to the vehicle's
+``steer_max_rad``, 0 if it is not finite), ``fallback = 1``, and is counted (``n_fallbacks``).
+This differs from ``hocbf_qp``, which holds the *nominal* angle: this controller's model is
+linearised about delta_m (its rows are exact there) and delta_m is one of its inputs
+(``ecu.controllers.safety_filter``; pinned by tests/ecu/test_safety_filter.py). The parameters,
+circle covers, object selection, input check, acceleration bounds and fallback command it shares
+with ``hocbf_qp`` are defined once in ``ecu.controllers.safety_filter``.
 
 Tuning (defaults) and measured behaviour. alpha_1 = alpha_2 = 1.5 1/s, margin_m = 0.3 m,
 c_V = 2 1/s, sigma_r = 0.05 rad/s, weight_lat_accel = 10, weight_slack = 10. Closed loop on the
@@ -149,7 +155,6 @@ dict), ``n_fallbacks`` and ``n_interventions`` (since ``reset``).
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 import subprocess
 import tempfile
@@ -163,17 +168,13 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from ecu.controllers import check_finite_fields, params_from_dict
-from ecu.controllers.hocbf_filter import circle_cover, object_circle_covers, select_nearest_objects
+from ecu.controllers.safety_filter import (ROW_NORM_EPS, STATUS_BAD_INPUT, STATUS_NO_QP, STATUS_UNSATISFIABLE_ROW,
+                                           QpSafetyFilter, SafetyFilterParams, circle_cover, object_circle_covers)
 from ecu.interfaces import EgoState, MotionCommand, TrackedObject
 from plant import vehicle_model as vm
 from runtime.native_build import cache_dir
 from plant.vehicle_params import VehicleParams
 
-_STATUS_NO_QP = 0.0
-_STATUS_BAD_INPUT = -1.0
-_STATUS_UNSATISFIABLE_ROW = -2.0
-_ROW_NORM_EPS = 1e-9
 _FAR_M = 1.0e4  # unused barrier pairs: an object circle this far from the ego
 _N_BOUND_ROWS = 3
 _CLF_ROW = 3
@@ -188,53 +189,27 @@ INPUT_NAMES: tuple[str, ...] = ("accel_mps2", "steer_rad")
 
 
 @dataclass(frozen=True)
-class HoclfHocbfParams:
-    """Configuration of :class:`HoclfHocbfQp`: safety distance, gains, weights, geometry, solver."""
+class HoclfHocbfParams(SafetyFilterParams):
+    """Configuration of :class:`HoclfHocbfQp`: the fields both safety filters have
+    (:class:`~ecu.controllers.safety_filter.SafetyFilterParams`: safety distance, gains, geometry,
+    acceleration limits, W_a and the lateral-acceleration weight, OSQP settings) and its own below.
+    The steering limit is the vehicle's ``steer_max_rad`` (table 4.3)."""
 
-    # safety requirement
-    min_distance_m: float = 2.0
-    margin_m: float = 0.3
-    # HOCBF gains of psi_1 = h' + alpha_1 h, psi_2 = psi_1' + alpha_2 psi_1 (linear class K)
-    alpha1_1ps: float = 1.5
-    alpha2_1ps: float = 1.5
     # CLF V = ((r - r_ref) / sigma_r)^2, L_f V + L_g V u + c_V V <= s
     clf_rate_1ps: float = 2.0
     clf_yaw_rate_scale_radps: float = 0.05
-    # cost W_a (a - a_nom)^2 + W_delta (delta - delta_nom)^2 + p_s s^2
-    weight_accel: float = 1.0
+    # cost W_a (a - a_nom)^2 + W_delta (delta - delta_nom)^2 + p_s s^2,
+    # W_delta = weight_steer + weight_lat_accel (d a_y / d delta)^2
     weight_steer: float = 1.0
-    weight_lat_accel: float = 10.0
     weight_slack: float = 10.0
-    # geometry
-    ego_length_m: float = 4.8
-    ego_width_m: float = 1.9
-    ego_circles: int = 3
-    max_object_circles: int = 3
-    max_objects: int = 10
-    max_range_m: float = 100.0
-    # input limits (the steering limit is the vehicle's steer_max_rad, table 4.3)
-    accel_min_mps2: float = -8.0
-    accel_max_mps2: float = 3.0
-    # solver
-    eps_abs: float = 1e-4
-    eps_rel: float = 1e-4
-    max_iter: int = 1000
-    feasibility_tol: float = 1e-3  # accepted violation of a unit-norm row
     # generate C for the CasADi evaluation and compile it (cached) instead of the SX virtual machine
     codegen: bool = False
     # overrides of plant.vehicle_params.VehicleParams fields (keep them equal to the plant's)
     vehicle: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        check_finite_fields(
-            self,
-            positive=("alpha1_1ps", "alpha2_1ps", "clf_rate_1ps", "clf_yaw_rate_scale_radps",
-                      "weight_accel", "weight_slack", "ego_length_m", "ego_width_m", "ego_circles",
-                      "max_object_circles", "max_objects", "max_range_m", "accel_max_mps2", "eps_abs",
-                      "max_iter", "feasibility_tol"),
-            non_negative=("min_distance_m", "margin_m", "weight_steer", "weight_lat_accel", "eps_rel"))
-        if self.accel_min_mps2 >= 0.0:
-            raise ValueError("HoclfHocbfParams.accel_min_mps2 must be < 0")
+        self._check(positive=("clf_rate_1ps", "clf_yaw_rate_scale_radps", "weight_slack"),
+                    non_negative=("weight_steer",))
         if self.weight_steer == 0.0 and self.weight_lat_accel == 0.0:
             raise ValueError("HoclfHocbfParams: weight_steer and weight_lat_accel must not both be 0")
         if not isinstance(self.vehicle, Mapping):
@@ -244,10 +219,6 @@ class HoclfHocbfParams:
             self.vehicle_params()
         except (TypeError, ValueError) as exc:
             raise ValueError(f"HoclfHocbfParams.vehicle: {exc}") from exc
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any] | None) -> "HoclfHocbfParams":
-        return params_from_dict(cls, values)
 
     def vehicle_params(self) -> VehicleParams:
         """The design model's vehicle: the plant's defaults with ``vehicle`` applied."""
@@ -473,8 +444,10 @@ class BarrierRows:
     n_objects: int
 
 
-class HoclfHocbfQp:
+class HoclfHocbfQp(QpSafetyFilter):
     """HOCLF-HOCBF-QP controller in the safety slot (see the module docstring)."""
+
+    EGO_INPUTS = QpSafetyFilter.EGO_INPUTS + ("steer_angle_rad",)  # the model is linearised about it
 
     def __init__(self, params: HoclfHocbfParams | Mapping[str, Any] | None = None) -> None:
         self.params = p = HoclfHocbfParams.from_dict(params)
@@ -528,20 +501,15 @@ class HoclfHocbfQp:
     # --- per-tick pieces ---------------------------------------------------------------------
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds (3,) of [a, delta, s]."""
-        p = self.params
-        return (np.array([p.accel_min_mps2, -self.steer_max_rad, 0.0]),
-                np.array([p.accel_max_mps2, self.steer_max_rad, np.inf]))
+        a_min, a_max = self.accel_bounds()
+        return (np.array([a_min, -self.steer_max_rad, 0.0]),
+                np.array([a_max, self.steer_max_rad, np.inf]))
 
     def scaling(self, lat_accel_per_steer: float) -> np.ndarray:
         """diag(S) (3,) with W_delta = weight_steer + weight_lat_accel (d a_y / d delta)^2."""
         p = self.params
         w_delta = p.weight_steer + p.weight_lat_accel * lat_accel_per_steer ** 2
         return np.sqrt(np.array([1.0, w_delta, p.weight_slack]) / p.weight_accel)
-
-    def select_objects(self, ego: EgoState, objects: Sequence[TrackedObject]) -> list[TrackedObject]:
-        """Objects predicted to ``ego.t_s``, within ``max_range_m``, nearest ``max_objects`` first."""
-        p = self.params
-        return select_nearest_objects(ego, objects, p.ego_length_m, p.ego_width_m, p.max_range_m, p.max_objects)
 
     def _fill_pairs(self, ego: EgoState, objects: Sequence[TrackedObject]) -> int:
         """Write the (ego circle, object circle) pairs into Q, Vo, D, S (ego circle major); returns
@@ -599,7 +567,7 @@ class HoclfHocbfQp:
         # barriers
         Gz = rows.G / scale[:2]
         gnorm = np.hypot(Gz[:, 0], Gz[:, 1])
-        use = gnorm > _ROW_NORM_EPS
+        use = gnorm > ROW_NORM_EPS
         G = Gz[use] / gnorm[use, None]
         b = rows.b[use] / gnorm[use]
         k = len(b)
@@ -615,7 +583,7 @@ class HoclfHocbfQp:
                objects: Sequence[TrackedObject]) -> tuple[MotionCommand, dict]:
         t_start = time.perf_counter()
         p = self.params
-        debug = {"intervened": 0.0, "fallback": 0.0, "qp_status": _STATUS_NO_QP, "n_objects": 0.0,
+        debug = {"intervened": 0.0, "fallback": 0.0, "qp_status": STATUS_NO_QP, "n_objects": 0.0,
                  "n_constraints": 0.0, "n_active": 0.0, "min_h_m2": p.max_range_m ** 2,
                  "min_distance_est_m": p.max_range_m, "min_psi1": p.max_range_m ** 2,
                  "min_psi2_nominal": p.max_range_m ** 2,
@@ -625,17 +593,11 @@ class HoclfHocbfQp:
                  "steer_rad": nominal.steer_rad, "eval_time_us": 0.0, "solve_time_us": 0.0,
                  "update_time_us": 0.0, "n_fallbacks": float(self.n_fallbacks),
                  "n_interventions": float(self.n_interventions)}
-        ego_vals = (ego.t_s, ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps, ego.yaw_rate_radps, ego.steer_angle_rad)
-        if not all(math.isfinite(v) for v in ego_vals) or not math.isfinite(nominal.accel_mps2) \
-                or not math.isfinite(nominal.steer_rad):
-            return self._fallback(ego, debug, _STATUS_BAD_INPUT, t_start)
-        for o in objects:
-            if not all(math.isfinite(v) for v in (o.t_s, o.x_m, o.y_m, o.yaw_rad, o.vx_mps, o.vy_mps,
-                                                   o.length_m, o.width_m)):
-                return self._fallback(ego, debug, _STATUS_BAD_INPUT, t_start)
+        if not self.inputs_finite(ego, nominal, objects):
+            return self._fallback(ego, debug, STATUS_BAD_INPUT, t_start)
         selected = self.select_objects(ego, objects)
         k = self._fill_pairs(ego, selected)
-        delta_m = min(max(ego.steer_angle_rad, -self.steer_max_rad), self.steer_max_rad)
+        delta_m = self.clamp_steer(ego.steer_angle_rad)
         self._ego_in[:] = (ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps, ego.yaw_rate_radps, delta_m,
                            nominal.steer_rad)
         t0 = time.perf_counter()
@@ -644,7 +606,7 @@ class HoclfHocbfQp:
         if not ok or not (np.all(np.isfinite(self._est)) and np.all(np.isfinite(self._clf))
                           and np.all(np.isfinite(self._h[:k])) and np.all(np.isfinite(self._lf2_h[:k]))
                           and np.all(np.isfinite(self._lg_lf_h[:k]))):
-            return self._fallback(ego, debug, _STATUS_BAD_INPUT, t_start)
+            return self._fallback(ego, debug, STATUS_BAD_INPUT, t_start)
         rows = self.barrier_rows(k, len(selected))
         vx, vy, r_ref, lat_gain = (float(v) for v in self._est)
         scale = self.scaling(lat_gain)
@@ -671,7 +633,7 @@ class HoclfHocbfQp:
         best = np.maximum(rows.G * lo[:2], rows.G * hi[:2]).sum(axis=1)
         if np.any(best < rows.b - p.feasibility_tol * (1.0 + np.hypot(rows.G[:, 0], rows.G[:, 1]))):
             self._warm_from_nominal = True
-            return self._fallback(ego, debug, _STATUS_UNSATISFIABLE_ROW, t_start)
+            return self._fallback(ego, debug, STATUS_UNSATISFIABLE_ROW, t_start)
         n_used, G_unit, b_unit = self._assemble(rows, u_nom, scale)
         t0 = time.perf_counter()
         self._prob.update(q=self._q, Ax=self._Ax, l=self._l, u=self._u)
@@ -701,17 +663,16 @@ class HoclfHocbfQp:
         return MotionCommand(a_cmd, steer), debug
 
     def _fallback(self, ego: EgoState, debug: dict, status: float, t_start: float) -> tuple[MotionCommand, dict]:
-        """Maximum braking with the steering held at its measured angle (0 if that is not finite)."""
-        p = self.params
-        steer = ego.steer_angle_rad if math.isfinite(ego.steer_angle_rad) else 0.0
-        steer = min(max(steer, -self.steer_max_rad), self.steer_max_rad)
+        """Maximum braking with the steering held at its *measured* angle ``ego.steer_angle_rad``
+        (clamped; 0 if not finite), the angle the model is linearised about
+        (``ecu.controllers.safety_filter``, "Fallback"); counted in ``n_fallbacks``."""
         self.n_fallbacks += 1
         if not debug["intervened"]:
             self.n_interventions += 1
-        debug.update(intervened=1.0, fallback=1.0, qp_status=status, accel_mps2=p.accel_min_mps2, steer_rad=steer,
-                     n_fallbacks=float(self.n_fallbacks), n_interventions=float(self.n_interventions),
+        cmd, debug = self.fallback_command(ego.steer_angle_rad, debug, status)
+        debug.update(n_fallbacks=float(self.n_fallbacks), n_interventions=float(self.n_interventions),
                      update_time_us=(time.perf_counter() - t_start) * 1e6)
-        return MotionCommand(p.accel_min_mps2, steer), debug
+        return cmd, debug
 
 
 __all__ = ["HoclfHocbfParams", "HoclfHocbfQp", "SingleTrackDesignModel", "BarrierRows", "relative_degree",

@@ -15,7 +15,7 @@ def _ego():
 
 
 def _objects(n):
-    return [u.ObjectEntry(i, u.OBJECT_CLASSES[i % 4], i * 1.5, -i * 0.5, 0.1 * i, 5.0, -1.0, 1.8, 0.6)
+    return [u.ObjectRecord(i, u.OBJECT_CLASSES[i % 4], i * 1.5, -i * 0.5, 0.1 * i, 5.0, -1.0, 1.8, 0.6)
             for i in range(n)]
 
 

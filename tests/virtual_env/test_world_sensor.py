@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from virtual_env.geometry import Footprint
-from virtual_env.sensor import Detection, VirtualSensor
+from transport.udp_codec import ObjectRecord
+from virtual_env.sensor import VirtualSensor
 
 EGO = Footprint(0.0, 0.0, 0.0, 4.5, 1.8)        # heading east; sensor at (2.4, 0)
 TINY = (0.1, 0.1)
@@ -18,7 +19,7 @@ def ped(x, y, yaw=0.0, size=TINY):
 
 
 def seen(sensor, ego, f):
-    return [d.actor_id for d in sensor.detect(ego, [(7, "pedestrian", f, 0.0, 0.0)])] == [7]
+    return [d.object_id for d in sensor.detect(ego, [(7, "pedestrian", f, 0.0, 0.0)])] == [7]
 
 
 def polar(r, bearing_deg, origin=(2.4, 0.0), heading=0.0):
@@ -30,7 +31,7 @@ def test_detection_carries_map_frame_fields():
     s = VirtualSensor()
     f = Footprint(20.0, 3.0, 1.2, 1.8, 0.6)
     (d,) = s.detect(EGO, [(42, "bicyclist", f, 1.5, -2.0)])
-    assert d == Detection(42, "bicyclist", 20.0, 3.0, 1.2, 1.5, -2.0, 1.8, 0.6)
+    assert d == ObjectRecord(42, "bicyclist", 20.0, 3.0, 1.2, 1.5, -2.0, 1.8, 0.6)
 
 
 def test_range_edges_and_behind():
@@ -147,7 +148,7 @@ def test_order_kept_and_empty():
     s = VirtualSensor()
     actors = [(3, "pedestrian", ped(10, 0), 0, 0), (1, "pedestrian", ped(-10, 0), 0, 0),
               (2, "vehicle", Footprint(30, 2, 0, 4.5, 1.8), 5, 0)]
-    assert [d.actor_id for d in s.detect(EGO, actors)] == [3, 2]
+    assert [d.object_id for d in s.detect(EGO, actors)] == [3, 2]
     assert s.detect(EGO, []) == []
 
 

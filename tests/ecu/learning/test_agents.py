@@ -226,7 +226,7 @@ def test_dqn_learns_cartpole_within_5000_steps(tmp_path):
                            overrides={"eps_decay_steps": 2500}, plots=False, progress=False))
     first = np.mean([e["reward"] for e in r.episodes[:20]])   # nearly random actions: about 22
     res = evaluate(EvalOptions(task="CartPole-v1", weights=tmp_path / "policy.npz", episodes=10,
-                               progress=False, timing=False))
+                               out=tmp_path / "eval" / "eval_cbf.json", progress=False, timing=False))
     assert first < 40
     assert res["summary"]["mean_reward"] > 100, res["summary"]
     assert res["summary"]["success_rate"] is None and res["summary"]["collisions"] is None
@@ -320,7 +320,8 @@ def test_rig_train_and_eval_on_the_corridor(tmp_path, capsys):
     assert "--set eps_decay_steps=1500" in card["command"]
 
     weights = str(out / "policy.npz")
-    assert main(["eval", CORRIDOR, "--weights", weights, "--episodes", "30", "--update-card", "--quiet"]) == 0
+    assert main(["eval", CORRIDOR, "--weights", weights, "--episodes", "30", "--update-card", "--quiet",
+                 "--out", str(out / "eval_cbf.json")]) == 0
     text = capsys.readouterr().out
     assert "CBF on" in text and "per decision: numpy median" in text
     res = json.loads((out / "eval_cbf.json").read_text())
@@ -346,8 +347,10 @@ def test_corridor_without_the_layer_lets_a_bad_policy_collide(tmp_path):
         lin[0].bias.copy_(torch.tensor([0.0, 1.0, 0.0]))
     from ecu.learning.agents import export_mlp
     path = export_mlp(lin, (2, 4), tmp_path / "left.npz")
-    on = evaluate(EvalOptions(task=CORRIDOR, weights=path, episodes=10, progress=False, timing=False))
-    off = evaluate(EvalOptions(task=CORRIDOR, weights=path, episodes=10, cbf=False, progress=False, timing=False))
+    on = evaluate(EvalOptions(task=CORRIDOR, weights=path, episodes=10, out=tmp_path / "on.json",
+                              progress=False, timing=False))
+    off = evaluate(EvalOptions(task=CORRIDOR, weights=path, episodes=10, cbf=False, out=tmp_path / "off.json",
+                               progress=False, timing=False))
     assert on["summary"]["collisions"] == 0 and on["summary"]["truncated"] == 10
     assert off["summary"]["collisions"] == 10 and off["summary"]["success_rate"] == 0.0
 
