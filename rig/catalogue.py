@@ -11,15 +11,13 @@ scenario, 1 if not, 2 if a run ended in a rig error.
 from __future__ import annotations
 
 import json
-import os
 import sys
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from rig.sweep import _progress, _rig_command
+from rig.runner import OptionError, PlannedRun, check_jobs, check_out, check_scenario, default_jobs, run_all
+from runtime.output_dir import make_output_dir
 
 
 @dataclass
@@ -28,6 +26,7 @@ class CatalogueOptions:
     scenarios: list[str] | None = None  # None: every file with catalogue = true
     jobs: int = 0
     progress: bool = True
+    replace: bool = False               # ``out`` holds an earlier catalogue: remove it first
 
 
 def catalogue_scenarios() -> list[str]:
@@ -39,24 +38,37 @@ def catalogue_scenarios() -> list[str]:
     return names
 
 
-def run_one(out: Path, scenario: str, safety: bool) -> dict:
-    import subprocess
-    run_dir = out / f"{scenario}_{'safety' if safety else 'no_safety'}"
-    cmd = [*_rig_command(), "up", "--scenario", scenario, "--out", str(run_dir), "--quiet",
-           *([] if safety else ["--no-safety"])]
-    t0 = time.monotonic()
-    p = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL)
-    row = {"scenario": scenario, "safety": safety, "exit_code": p.returncode, "run_dir": str(run_dir),
-           "wall_s": round(time.monotonic() - t0, 1)}
-    try:
-        s = json.loads((run_dir / "summary.json").read_text())
-    except (OSError, ValueError):
-        row.update(verdict="error", reason=(p.stderr.strip().splitlines() or ["no summary.json"])[-1])
-        return row
-    row.update(verdict=s["verdict"], reason=s["reason"], collision=s["collision"],
-               min_distance_m=s["min_distance_m"],
-               first_intervention_t_s=(s.get("ecu") or {}).get("first_intervention_t_s"), sim_time_s=s["sim_time_s"])
-    return row
+def _summary_columns(s: dict) -> dict:
+    """A catalogue row's columns from a run's ``summary.json``."""
+    return dict(verdict=s["verdict"], reason=s["reason"], collision=s["collision"],
+                min_distance_m=s["min_distance_m"],
+                first_intervention_t_s=(s.get("ecu") or {}).get("first_intervention_t_s"), sim_time_s=s["sim_time_s"])
+
+
+def planned_runs(out: Path, names: list[str]) -> list[PlannedRun]:
+    """Each scenario without (``--no-safety``) and with the safety layer, in ``OUT/NAME_[no_]safety``."""
+    return [PlannedRun(out / f"{n}_{'safety' if safety else 'no_safety'}",
+                       ("--scenario", n, "--quiet", *([] if safety else ["--no-safety"])),
+                       {"scenario": n, "safety": safety})
+            for n in names for safety in (False, True)]
+
+
+def check_options(opts: CatalogueOptions) -> list[str]:
+    """The scenarios to run, each file checked as ``rig up`` checks it, and the other options, before
+    any run starts. :class:`~rig.runner.OptionError` names the option."""
+    if opts.scenarios:
+        for i, n in enumerate(opts.scenarios):
+            if n in opts.scenarios[:i]:
+                raise OptionError(f"--scenarios: {n!r} is given twice")
+            check_scenario(n, "--scenarios")
+        names = list(opts.scenarios)
+    else:
+        names = catalogue_scenarios()
+        for n in names:
+            check_scenario(n, "catalogue scenario")
+    check_jobs(opts.jobs)
+    check_out(opts.out, "catalogue", opts.replace)
+    return names
 
 
 def finding(rows: list[dict], min_distance_m: float = 2.0) -> dict[str, tuple[bool, str]]:
@@ -99,27 +111,18 @@ def write_table(rows: list[dict], found: dict, out: Path) -> str:
 
 
 def catalogue(opts: CatalogueOptions) -> int:
-    names = opts.scenarios or catalogue_scenarios()
-    from runtime.scenario import load_scenario
-    for n in names:
-        load_scenario(n)  # a broken file fails here, with its own error
-    opts.out.mkdir(parents=True, exist_ok=True)
-    jobs = opts.jobs or max(1, os.cpu_count() or 1)
-    grid = [(n, safety) for n in names for safety in (False, True)]
-    print(f"catalogue: {len(names)} scenarios x safety off/on = {len(grid)} runs, {jobs} in parallel -> {opts.out}",
+    try:
+        names = check_options(opts)   # before any run, and before the folder is made
+    except OptionError as exc:
+        print(f"rig catalogue: {exc}", file=sys.stderr)
+        return 2
+    make_output_dir(opts.out, "catalogue", opts.replace)
+    jobs = default_jobs(opts.jobs)
+    plan = planned_runs(opts.out, names)
+    print(f"catalogue: {len(names)} scenarios x safety off/on = {len(plan)} runs, {jobs} in parallel -> {opts.out}",
           file=sys.stderr)
-    rows: list[dict] = []
-    lock = threading.Lock()
     t0 = time.monotonic()
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(run_one, opts.out, n, s) for n, s in grid]
-        for fut in as_completed(futures):
-            with lock:
-                rows.append(fut.result())
-                if opts.progress:
-                    _progress(len(rows), len(grid), sum(r["verdict"] == "error" for r in rows), t0)
-    order = {(n, s): i for i, (n, s) in enumerate(grid)}
-    rows.sort(key=lambda r: order[(r["scenario"], r["safety"])])
+    rows = run_all(plan, _summary_columns, jobs=jobs, progress=opts.progress, wall_digits=1, t0=t0)
     found = finding(rows)
     print(write_table(rows, found, opts.out))
     print(f"wrote table.md and results.json in {opts.out} ({time.monotonic() - t0:.0f} s)")

@@ -108,16 +108,23 @@ def _add_impairment_options(p: argparse.ArgumentParser) -> None:
                    help="jitter never reorders this link (a FIFO, like a CAN bus)")
 
 
+def _numbers(text: str | None, kind: type, option: str) -> list:
+    """``"1,2,3"`` as numbers of ``kind``; ``ValueError`` naming ``option``."""
+    try:
+        return [kind(v) for v in (text or "").split(",") if v]
+    except ValueError:
+        raise ValueError(f"{option}: expected comma-separated {kind.__name__} numbers, got {text!r}") from None
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from rig.sweep import SweepOptions, sweep
     out = args.out or Path("runs") / f"sweep-{Path(args.scenario).stem}-{datetime.now():%Y%m%d-%H%M%S}"
-    opts = SweepOptions(scenario=args.scenario, out=out, delays=args.delay, losses=args.loss,
-                        laterals=[c for c in (args.lateral or "").split(",") if c],
-                        seeds=[int(s) for s in (args.seeds or "").split(",") if s],
-                        extra_args=args.up_arg, jobs=args.jobs,
-                        overlay_delays_s=[float(d) for d in (args.overlay or "").split(",") if d],
-                        progress=not args.quiet, check=args.check)
     try:
+        opts = SweepOptions(scenario=args.scenario, out=out, delays=args.delay, losses=args.loss,
+                            laterals=[c for c in (args.lateral or "").split(",") if c],
+                            seeds=_numbers(args.seeds, int, "--seeds"), extra_args=args.up_arg, jobs=args.jobs,
+                            overlay_delays_s=_numbers(args.overlay, float, "--overlay"),
+                            progress=not args.quiet, check=args.check, replace=args.replace)
         return sweep(opts)
     except (ScenarioError, ValueError) as exc:
         print(f"rig sweep: {exc}", file=sys.stderr)
@@ -142,7 +149,8 @@ def _cmd_catalogue(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / f"catalogue-{datetime.now():%Y%m%d-%H%M%S}"
     names = [n for n in (args.scenarios or "").split(",") if n]
     try:
-        return catalogue(CatalogueOptions(out=out, scenarios=names or None, jobs=args.jobs, progress=not args.quiet))
+        return catalogue(CatalogueOptions(out=out, scenarios=names or None, jobs=args.jobs, progress=not args.quiet,
+                                          replace=args.replace))
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
         return 2
@@ -306,6 +314,7 @@ def _add_run_set_parsers(sub) -> None:
     w.add_argument("--up-arg", action="append", default=[], help="extra argument for every rig up (repeatable)")
     w.add_argument("--check", choices=["delay-tolerance"], default=None,
                    help="check a finding on the results (exit 1 if it does not hold)")
+    w.add_argument("--replace", action="store_true", help="--out holds an earlier sweep: remove it first")
     w.add_argument("--quiet", action="store_true", help="no progress line")
     w.set_defaults(func=_cmd_sweep)
     s = sub.add_parser("scenarios", help="list the scenario files (scenarios/*.toml) and check each")
@@ -314,6 +323,7 @@ def _add_run_set_parsers(sub) -> None:
     c.add_argument("--scenarios", default=None, metavar="S1,S2,...", help="only these (default: catalogue = true)")
     c.add_argument("--out", type=Path, default=None, help="folder (default: a new one under runs/)")
     c.add_argument("--jobs", type=int, default=0, help="runs in parallel (default: the number of cores)")
+    c.add_argument("--replace", action="store_true", help="--out holds an earlier catalogue: remove it first")
     c.add_argument("--quiet", action="store_true", help="no progress line")
     c.set_defaults(func=_cmd_catalogue)
     r = sub.add_parser("report", help="plots, an HTML page and a Foxglove layout of a run, from its run.mcap")

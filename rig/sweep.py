@@ -8,20 +8,19 @@ ended in a rig error.
 """
 from __future__ import annotations
 
+import argparse
 import csv
 import itertools
 import json
-import os
 import re
-import shutil
-import subprocess
 import sys
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rig.runner import (OptionError, PlannedRun, check_jobs, check_out, check_scenario, default_jobs,
+                        run_all)
+from runtime.output_dir import make_output_dir
 
 
 @dataclass(frozen=True)
@@ -49,20 +48,31 @@ class SweepOptions:
     overlay_delays_s: list[float] = field(default_factory=list)
     progress: bool = True
     check: str | None = None   # "delay-tolerance": check seed fig. 3.10's finding on the results
+    replace: bool = False      # ``out`` holds an earlier sweep: remove it first
 
 
 def _axis(spec: str, option: str) -> tuple[str, list[str]]:
+    """``LINK=v1,v2,...`` of ``--delay`` or ``--loss``: the link one of ``transport.impairment_options.LINKS``,
+    each value one that ``rig up --delay/--loss LINK=VALUE`` takes (checked by the same parser)."""
+    from transport.impairment_options import LINKS, parse_impairment_options
     if "=" not in spec:
-        raise ValueError(f"--{option} {spec!r}: expected LINK=v1,v2,... (for example ecu-plant=0,0.1,0.2)")
+        raise OptionError(f"--{option} {spec!r}: expected LINK=v1,v2,... (for example ecu-plant=0,0.1,0.2)")
     link, values = spec.split("=", 1)
+    link = link.strip()
+    if link not in LINKS:
+        raise OptionError(f"--{option}: unknown link {link!r} (links: {', '.join(LINKS)})")
     vals = [v.strip() for v in values.split(",") if v.strip()]
     if not vals:
-        raise ValueError(f"--{option} {spec!r}: no values")
+        raise OptionError(f"--{option} {spec!r}: no values")
     for v in vals:
         try:
             float(v)
         except ValueError:
-            raise ValueError(f"--{option} {spec!r}: {v!r} is not a number") from None
+            raise OptionError(f"--{option} {spec!r}: {v!r} is not a number") from None
+        try:
+            parse_impairment_options(**{option: [f"{link}={v}"]})   # in range, as rig up checks it
+        except ValueError as exc:
+            raise OptionError(str(exc)) from None
     return f"{option}:{link}", vals
 
 
@@ -70,6 +80,9 @@ def build_grid(opts: SweepOptions) -> list[GridPoint]:
     axes: list[tuple[str, list[str]]] = []
     axes += [_axis(s, "delay") for s in opts.delays]
     axes += [_axis(s, "loss") for s in opts.losses]
+    for name in {a for a, _ in axes if [b for b, _ in axes].count(a) > 1}:
+        option, link = name.split(":", 1)
+        raise OptionError(f"--{option}: link {link} is given twice")
     if opts.laterals:
         axes.append(("lateral", list(opts.laterals)))
     if opts.seeds:
@@ -77,6 +90,63 @@ def build_grid(opts: SweepOptions) -> list[GridPoint]:
     names = [a for a, _ in axes]
     combos = itertools.product(*[v for _, v in axes]) if axes else [()]
     return [GridPoint(i, dict(zip(names, c))) for i, c in enumerate(combos)]
+
+
+_IMPAIRMENT_OPTIONS = ("delay", "jitter", "loss", "duplicate", "reorder", "preserve_order")
+
+
+class _UpArgParser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise OptionError(f"--up-arg: {message}")
+
+
+def _up_arg_options(extra_args: list[str]) -> argparse.Namespace:
+    """The options of ``--up-arg`` that the sweep checks (the rest ``rig up`` checks itself)."""
+    p = _UpArgParser(prog="rig up", add_help=False, allow_abbrev=False)
+    for name in _IMPAIRMENT_OPTIONS:
+        p.add_argument(f"--{name.replace('_', '-')}", action="append", default=[])
+    for name in ("lateral", "scenario", "out"):
+        p.add_argument(f"--{name}", default=None)
+    known, _ = p.parse_known_args(extra_args)
+    for name in ("scenario", "out"):
+        if getattr(known, name) is not None:
+            raise OptionError(f"--up-arg: --{name} is the sweep's own (give rig sweep --{name})")
+    return known
+
+
+def check_options(opts: SweepOptions) -> list[GridPoint]:
+    """Every option and the scenario file checked before any run starts, with the functions ``rig up``
+    checks them with; the grid. :class:`~rig.runner.OptionError` names the option."""
+    extra = _up_arg_options(opts.extra_args)
+    laterals = [extra.lateral] if extra.lateral else list(opts.laterals)  # --up-arg comes last: it wins
+    check_scenario(opts.scenario, "--scenario", laterals)
+    from transport.impairment_options import parse_impairment_options
+    given = {name: getattr(extra, name) for name in _IMPAIRMENT_OPTIONS}
+    try:
+        parse_impairment_options(**given)
+    except ValueError as exc:
+        raise OptionError(f"--up-arg: {exc}") from None
+    grid = build_grid(opts)
+    if any(given.values()):
+        for point in grid:   # the axes and --up-arg together, as each rig up gets them
+            axes = {o: [f"{a.split(':', 1)[1]}={v}" for a, v in point.values.items() if a.startswith(o + ":")]
+                    for o in ("delay", "loss")}
+            try:
+                parse_impairment_options(**{o: given[o] + axes.get(o, []) for o in _IMPAIRMENT_OPTIONS})
+            except ValueError as exc:
+                raise OptionError(f"{exc} (an axis with --up-arg)") from None
+    if opts.check == "delay-tolerance":
+        dax = next((k for k in (grid[0].values if grid else {}) if k.startswith("delay:")), None)
+        if dax is None:
+            raise OptionError("--check delay-tolerance: the sweep has no --delay axis")
+        have = {(p.values.get("lateral"), float(p.values[dax])) for p in grid}
+        missing = [k for k in (("pid", 0.3), ("cdob_pid", 0.3), ("cdob_pid", 0.0)) if k not in have]
+        if missing:
+            raise OptionError(f"--check delay-tolerance: the grid lacks runs for {missing} "
+                              f"(give --delay {dax.split(':', 1)[1]}=0,...,0.3 --lateral pid,cdob_pid)")
+    check_jobs(opts.jobs)
+    check_out(opts.out, "sweep", opts.replace)
+    return grid
 
 
 def up_args(point: GridPoint) -> list[str]:
@@ -92,42 +162,20 @@ def up_args(point: GridPoint) -> list[str]:
     return args
 
 
-def _rig_command() -> list[str]:
-    exe = shutil.which("rig")
-    return [exe] if exe else [sys.executable, "-m", "rig.cli"]
+def _summary_columns(s: dict) -> dict:
+    """A sweep row's columns from a run's ``summary.json``."""
+    lat = s.get("lateral") or {}
+    return dict(verdict=s["verdict"], reason=s["reason"], collision=s["collision"],
+                min_distance_m=s["min_distance_m"], max_lateral_error_m=lat.get("max_abs_error_m"),
+                rms_lateral_error_m=lat.get("rms_error_m"), diverged=lat.get("diverged"),
+                sim_time_s=s["sim_time_s"], realtime_factor=s["realtime_factor"])
 
 
-def run_point(opts: SweepOptions, point: GridPoint) -> dict:
-    out = opts.out / f"run{point.index:03d}_{point.label}"
-    cmd = [*_rig_command(), "up", "--scenario", opts.scenario, "--out", str(out), "--quiet",
-           *up_args(point), *opts.extra_args]
-    t0 = time.monotonic()
-    p = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL)
-    (out / "rig_up.stdout.txt").write_text(p.stdout) if out.exists() else None
-    row = {"index": point.index, **point.values, "exit_code": p.returncode, "run_dir": str(out),
-           "wall_s": round(time.monotonic() - t0, 2)}
-    try:
-        s = json.loads((out / "summary.json").read_text())
-    except (OSError, ValueError):
-        row.update(verdict="error", reason=(p.stderr.strip().splitlines() or ["no summary.json"])[-1])
-        return row
-    lat = s.get("lateral", {})
-    row.update(verdict=s["verdict"], reason=s["reason"], collision=s["collision"],
-               min_distance_m=s["min_distance_m"], max_lateral_error_m=lat.get("max_abs_error_m"),
-               rms_lateral_error_m=lat.get("rms_error_m"), diverged=lat.get("diverged"),
-               sim_time_s=s["sim_time_s"], realtime_factor=s["realtime_factor"])
-    return row
-
-
-def _progress(done: int, total: int, errors: int, t0: float) -> None:
-    width = 30
-    fill = int(width * done / max(1, total))
-    line = (f"[{'#' * fill}{'.' * (width - fill)}] {done}/{total} runs, {errors} errors, "
-            f"{time.monotonic() - t0:5.0f} s")
-    if sys.stderr.isatty():
-        print("\r" + line, end="" if done < total else "\n", file=sys.stderr, flush=True)
-    else:
-        print(line, file=sys.stderr, flush=True)
+def planned_runs(opts: SweepOptions, grid: list[GridPoint]) -> list[PlannedRun]:
+    """One ``rig up`` per grid point, in ``OUT/runNNN_LABEL``; its row starts with the index and the axes."""
+    return [PlannedRun(opts.out / f"run{p.index:03d}_{p.label}",
+                       ("--scenario", opts.scenario, "--quiet", *up_args(p), *opts.extra_args),
+                       {"index": p.index, **p.values}) for p in grid]
 
 
 def write_results(rows: list[dict], out: Path) -> None:
@@ -251,23 +299,17 @@ def check_delay_tolerance(rows: list[dict], delay_s: float = 0.3) -> tuple[bool,
 
 
 def sweep(opts: SweepOptions) -> int:
-    from runtime.scenario import load_scenario
-    load_scenario(opts.scenario)  # fail early with the file's own error
-    grid = build_grid(opts)
-    opts.out.mkdir(parents=True, exist_ok=True)
-    jobs = opts.jobs or max(1, os.cpu_count() or 1)
+    try:
+        grid = check_options(opts)   # before any run, and before the sweep's folder is made
+    except OptionError as exc:
+        print(f"rig sweep: {exc}", file=sys.stderr)
+        return 2
+    make_output_dir(opts.out, "sweep", opts.replace)
+    jobs = default_jobs(opts.jobs)
     print(f"sweep of {opts.scenario}: {len(grid)} runs, {jobs} in parallel -> {opts.out}", file=sys.stderr)
-    rows: list[dict] = []
-    lock = threading.Lock()
     t0 = time.monotonic()
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(run_point, opts, p) for p in grid]
-        for fut in as_completed(futures):
-            with lock:
-                rows.append(fut.result())
-                if opts.progress:
-                    _progress(len(rows), len(grid), sum(r["verdict"] == "error" for r in rows), t0)
-    rows.sort(key=lambda r: r["index"])
+    rows = run_all(planned_runs(opts, grid), _summary_columns, jobs=jobs, progress=opts.progress,
+                   wall_digits=2, save_stdout=True, t0=t0)
     write_results(rows, opts.out)
     plots = plot_results(rows, opts.out, opts.overlay_delays_s)
     errors = [r for r in rows if r["verdict"] == "error"]

@@ -18,6 +18,8 @@ MARKERS = {
     "report": ("index.html", "report.json"),
     "training run": ("model_card.json", "policy.npz", "episodes.csv"),
     "evaluation": ("eval_cbf.json", "eval_no_cbf.json"),
+    "sweep": ("results.json", "results.csv"),
+    "catalogue": ("results.json", "table.md"),
 }
 
 

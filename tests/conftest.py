@@ -1,38 +1,20 @@
-"""Shared helpers: end-to-end runs of `rig up`, launched as a user launches them (the installed `rig` command)."""
+"""Shared helpers: end-to-end runs of `rig up`, launched as a user launches them (the installed `rig` command),
+through the same runner as `rig sweep` and `rig catalogue` (rig.runner)."""
 from __future__ import annotations
 
-import json
 import os
-import shutil
 import subprocess
-import sys
-from dataclasses import dataclass
+import time
 from pathlib import Path
 
 import pytest
 
-
-@dataclass
-class Run:
-    returncode: int
-    out: Path
-    stdout: str
-    stderr: str
-
-    @property
-    def summary(self) -> dict:
-        return json.loads((self.out / "summary.json").read_text())
-
-
-def rig_command() -> list[str]:
-    exe = shutil.which("rig")
-    return [exe] if exe else [sys.executable, "-m", "rig.cli"]
+from rig.runner import Run, rig_command, run_up, start_up
 
 
 def rig_up(out: Path, *args: str, timeout_s: float = 600) -> Run:
-    cmd = [*rig_command(), "up", "--out", str(out), *args]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, stdin=subprocess.DEVNULL)
-    return Run(p.returncode, out, p.stdout, p.stderr)
+    """`rig up --out OUT ARGS` to its end: exit code, stdout, stderr, wall time and `.summary`."""
+    return run_up(out, *args, timeout_s=timeout_s)
 
 
 def rig_processes_of(out: Path) -> list[str]:
@@ -52,14 +34,12 @@ def rig_processes_of(out: Path) -> list[str]:
 
 
 def rig_start(out: Path, *args: str) -> subprocess.Popen:
-    """`rig up --out OUT ARGS` in the background, for tests that act on a run while it goes."""
-    return subprocess.Popen([*rig_command(), "up", "--quiet", "--out", str(out), *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    """`rig up --quiet --out OUT ARGS` in the background, for tests that act on a run while it goes."""
+    return start_up(out, "--quiet", *args)
 
 
 def rig_wait_running(p: subprocess.Popen, out: Path, min_bytes: int = 100_000, timeout_s: float = 120) -> None:
     """Until the run's recording holds ``min_bytes`` (the processes are stepping)."""
-    import time
     deadline = time.monotonic() + timeout_s
     mcap = out / "run.mcap"
     while not mcap.exists() or mcap.stat().st_size < min_bytes:

@@ -35,8 +35,10 @@ def test_sweep_runs_the_grid_and_writes_tables_and_plots(tmp_path, rig):
 
 
 def test_sweep_exits_non_zero_when_a_run_errors(tmp_path, rig):
-    p = _sweep(rig, tmp_path / "bad", "--delay", "ecu-plant=0", "--lateral", "no_such_controller")
+    # options pass the sweep's checks (tests/rig/test_sweep_options.py), but the ECU cannot open
+    # its CAN bus: the run itself ends in a rig error
+    p = _sweep(rig, tmp_path / "bad", "--delay", "ecu-plant=0", "--up-arg=--can-interface=no_such_interface")
     assert p.returncode == 2
     assert "rig error" in p.stderr
     rows = json.loads((tmp_path / "bad" / "results.json").read_text())
-    assert rows[0]["verdict"] == "error" and "no_such_controller" in rows[0]["reason"]
+    assert rows[0]["verdict"] == "error" and rows[0]["exit_code"] == 2 and "no_such_interface" in rows[0]["reason"]

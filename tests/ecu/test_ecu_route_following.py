@@ -129,21 +129,41 @@ def test_windowed_search_keeps_to_the_current_leg_and_reset_searches_everything(
     assert dbg["path_s_m"] > 150.0
 
 
-def test_search_cost_does_not_grow_with_route_length():
+def test_search_cost_does_not_grow_with_route_length(monkeypatch):
+    """After the first call, each call projects onto the segments of one search window, however long
+    the route: counted (the segments handed to the projection), not timed; the time is printed."""
     import time
 
-    def per_call_us(n_points):
+    from ecu.controllers import route_following
+
+    searched: list[int] = []
+    project = route_following._Polyline.project
+
+    def counting(self, x, y, i0, i1):
+        searched.append(i1 - i0)
+        return project(self, x, y, i0, i1)
+
+    monkeypatch.setattr(route_following._Polyline, "project", counting)
+
+    def segments_per_call(n_points):
         wp = np.column_stack((np.linspace(0, 0.5 * (n_points - 1), n_points), np.zeros(n_points)))
         route = Route(wp, 10.0)
         ctrl = PurePursuitController(None)
+        searched.clear()
         ctrl.update(EgoState(0.0, 0.0, 0.0, 0.0, 10.0), route)  # full search once
+        assert searched == [n_points - 1]
+        searched.clear()
         t0 = time.perf_counter()
         for k in range(300):
             ctrl.update(EgoState(k * DT, 0.1 * k, 0.1, 0.0, 10.0), route)
-        return (time.perf_counter() - t0) / 300 * 1e6
+        per_call_us = (time.perf_counter() - t0) / 300 * 1e6
+        assert len(searched) == 300
+        return max(searched), per_call_us
 
-    small, large = per_call_us(1_000), per_call_us(400_000)
-    assert large < 3.0 * small + 20.0, (small, large)
+    (small, small_us), (large, large_us) = segments_per_call(1_000), segments_per_call(400_000)
+    print(f"\n[route] per call: {small_us:.0f} us on 1,000 points, {large_us:.0f} us on 400,000 (printed, not asserted)")
+    window = PurePursuitParams().search_window_m / 0.5   # segments of 0.5 m in the search window
+    assert small == large <= window + 2, (small, large)
 
 
 def test_route_before_the_start_extends_the_first_segment_and_duplicates_are_ignored():

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -52,11 +53,17 @@ def test_a_dead_or_stopped_process_ends_the_run_as_a_rig_error(tmp_path, rig, mo
         assert "exited with code -9" in s["reason"]
     else:
         assert "stopped (SIGSTOP?)" in s["reason"]
-    # CLOCK_MONOTONIC is shared by the processes: how long the supervisor took to notice. The
-    # target is 0.5 s; on these shared VMs it is printed and only bounded loosely here.
+        # the README's rule: past the first 10 lockstep ticks (or in real time) a process that
+        # stops answering is given up on after 0.4 s of silence (HANG_TIMEOUT_S)
+        m = re.search(r"did not acknowledge lockstep tick (\d+) within 0\.4 s|sent no heartbeat for 0\.4 s",
+                      s["reason"])
+        assert m, s["reason"]
+        assert mode == "realtime" or int(m.group(1)) >= 10, s["reason"]
+    # CLOCK_MONOTONIC is shared by the processes: how long the supervisor took to notice. It is
+    # a figure for the README, printed, never asserted (these VMs freeze processes at times).
     detect_s = (s["error_detected_monotonic_ns"] - t_fault_ns) / 1e9
     print(f"\n[faults] {mode}: {sig.name} of {victim} noticed after {detect_s * 1e3:.0f} ms")
-    assert 0 < detect_s < 5.0
+    assert detect_s > 0
     assert rig.processes_of(out) == []
     with open(out / "run.mcap", "rb") as f:
         counts = make_reader(f).get_summary().statistics.channel_message_counts

@@ -7,7 +7,6 @@ import re
 import subprocess
 import sys
 import textwrap
-import time
 import zipfile
 from pathlib import Path
 
@@ -79,11 +78,16 @@ def test_model_description_matches_the_variable_table(fmu_path):
     assert all(u.dependencies == [] for u in md.outputs)  # no direct feedthrough
 
 
-def test_cached_build_is_reused(fmu_cache_dir, fmu_path):
-    t0 = time.perf_counter()
+def test_cached_build_is_reused(fmu_cache_dir, fmu_path, monkeypatch):
+    """Not timed: the cached FMU is returned without a build (none is started, the file is untouched)."""
+    builds = []
+    monkeypatch.setattr(fmu_build, "build_fmu", lambda *a, **kw: builds.append(a))  # a rebuild would be seen here
+    before = fmu_path.stat()
     again = fmu_build.ensure_fmu(fmu_cache_dir)
     assert again == fmu_path
-    assert time.perf_counter() - t0 < 0.5
+    assert builds == []
+    after = fmu_path.stat()
+    assert (after.st_ino, after.st_mtime_ns, after.st_size) == (before.st_ino, before.st_mtime_ns, before.st_size)
     assert fmu_path.parent.name == fmu_build.build_key()
     assert fmu_path.name == "VehicleSingleTrack.fmu"
 

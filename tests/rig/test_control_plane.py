@@ -1,4 +1,5 @@
 """Zenoh control plane: two real sessions on loopback with scouting off; record batch framing."""
+import queue
 import time
 
 import pytest
@@ -20,6 +21,30 @@ def test_endpoints_off_loopback_are_refused():
         zenoh_config("client", connect=["tcp/10.0.0.1:7447"])
 
 
+PROBE = "probe"
+
+
+def _wait_for_sample(q: "queue.SimpleQueue", send, timeout_s: float = 10.0) -> tuple[str, bytes]:
+    """Send probes until the subscriber behind ``q`` gets one (its subscription has reached the
+    sender), for up to ``timeout_s``; the first sample it gets."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        send()
+        try:
+            return q.get(timeout=0.05)
+        except queue.Empty:
+            assert time.monotonic() < deadline, f"no sample within {timeout_s} s: the subscription did not spread"
+
+
+def _get_skipping_probes(q: "queue.SimpleQueue", n: int, timeout_s: float = 10.0) -> list[tuple[str, bytes]]:
+    got = []
+    while len(got) < n:
+        key, payload = q.get(timeout=timeout_s)
+        if not key.endswith("/" + PROBE):
+            got.append((key, payload))
+    return got
+
+
 def test_router_and_client_exchange_json_and_runs_do_not_cross_talk():
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = ControlPlane(open_session("router", ep), "runA")
@@ -27,15 +52,22 @@ def test_router_and_client_exchange_json_and_runs_do_not_cross_talk():
     other = ControlPlane(open_session("client", ep), "runB")
     try:
         q = router.subscribe_queue("ack", "*")
-        time.sleep(0.3)  # let the subscription reach the clients
+        q_b = ControlPlane(router.session, "runB").subscribe_queue("ack", "*")  # the router's view of run B
+        # until each client's puts reach the router (no fixed sleep: the subscriptions spread when they do)
+        _wait_for_sample(q, lambda: client.put_json({}, "ack", PROBE))
+        _wait_for_sample(q_b, lambda: other.put_json({}, "ack", PROBE))
         other.put_json({"k": 99}, "ack", "ecu")
         for k in range(50):
             client.put_json({"k": k}, "ack", "plant")
-        got = [q.get(timeout=5) for _ in range(50)]
+        got = _get_skipping_probes(q, 50)
         assert [key for key, _ in got] == ["rig/runA/ack/plant"] * 50
         assert got[-1][1] == b'{"k":49}'
-        time.sleep(0.1)
-        assert q.empty()
+        # run B's message reached the router (its own subscriber has it) and not run A's subscriber
+        assert _get_skipping_probes(q_b, 1) == [("rig/runB/ack/ecu", b'{"k":99}')]
+        late = []
+        while not q.empty():
+            late.append(q.get_nowait()[0])
+        assert set(late) <= {f"rig/runA/ack/{PROBE}"}, late
     finally:
         for cp in (client, other, router):
             cp.close()
