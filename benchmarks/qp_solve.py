@@ -56,7 +56,8 @@ and in its numpy form for comparison; the compiled call covers the row scaling, 
 projection and the saturation, the numpy column the projection alone). The filter is built with
 ``max_objects = max(N, 10)`` (10 is the default the ECU runs with, so the QP has its deployed,
 padded row count ``2 + max_objects * 9``); ``--max-objects`` sets another value (never below N).
-Progress goes to stderr.
+Progress goes to stderr. The problems (the recorded sequence, the QP of a step, its exact solution
+and the cvxpy formulations) are in ``benchmarks/qp_cases.py``.
 """
 from __future__ import annotations
 
@@ -67,7 +68,7 @@ import math
 import sys
 import time
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -81,184 +82,17 @@ import cvxpy as cp  # noqa: E402
 import osqp  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
-from ecu.actuation import yaw_rate_from_steer  # noqa: E402
-from ecu.controllers import make_controller  # noqa: E402
+from benchmarks.qp_cases import (DT_S, NEAR_PARALLEL_DEG, SOLVED, CvxpyParam, CvxpyRebuild, QpData,  # noqa: E402
+                                 Step, exact_qp_solution, near_parallel_vertex, qp_data, record_sequence)
 from ecu.controllers.hocbf_filter import HocbfParams, HocbfSafetyFilter  # noqa: E402
-from ecu.interfaces import EgoState, MotionCommand, Route, TrackedObject  # noqa: E402
 
-DT_S = 0.01  # ECU low-level period
-EPISODE_STEPS = 250
-WHEELBASE_M = 4.0
-LR_M = 2.0  # CG to rear axle of the plant
-SOLVED = (1, 2)  # OSQP status_val: solved, solved inaccurate
 MAX_ITER_REACHED = 7
-ROW_NORM_EPS = 1e-9  # as the filter: rows of smaller norm are left out
-UNUSED_ROW_B = -1e20  # lower bound of a padding row 0 z >= b in the DPP problem (never active)
-NEAR_PARALLEL_DEG = 10.0  # two active rows within this of (anti)parallel: a near-degenerate vertex
 OSQP_TARGET_P99_US = 100.0
 SPEEDUP_TARGET = 20.0
 
 
-@dataclass(frozen=True)
-class Step:
-    """One control step of the recorded sequence: what the filter was given."""
-
-    ego: EgoState
-    nominal: MotionCommand
-    objects: tuple[TrackedObject, ...]
-
-
-@dataclass(frozen=True)
-class QpData:
-    """The filter's QP of one step in z = S u: minimise 1/2 z' diag(Px) z + q'z subject to
-    G z >= b (G (k, 2) unit-norm rows, b (k,)) and z_lo <= z <= z_hi (2,); ``scale`` = diag(S)
-    (2,), ``u_lo``/``u_hi`` (2,) the bounds of u = [a, w]."""
-
-    Px: np.ndarray
-    q: np.ndarray
-    G: np.ndarray
-    b: np.ndarray
-    z_lo: np.ndarray
-    z_hi: np.ndarray
-    scale: np.ndarray
-    u_lo: np.ndarray
-    u_hi: np.ndarray
-
-
 def _progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-# ----------------------------------------------------------------------------- the sequence
-
-def episode_objects(rng: np.random.Generator, n: int, v_ego_mps: float) -> list[TrackedObject]:
-    """N VRUs at t = 0 around a straight road along +x (ego at the origin): object 0 a bicyclist
-    crossing at 25-40 m that meets the ego within +-0.5 s, then alternately pedestrians crossing
-    20-45 m ahead and pedestrians walking along the kerbs (3.5-6 m off the centre line)."""
-    objs = []
-    x_c = rng.uniform(25.0, 40.0)
-    side = rng.choice((-1.0, 1.0))
-    v_b = rng.uniform(4.0, 6.0)
-    y0 = side * v_b * (x_c / v_ego_mps + rng.uniform(-0.5, 0.5))
-    objs.append(TrackedObject(0, "bicyclist", 0.0, x_c, y0, math.atan2(-side, 0.0), 0.0, -side * v_b, 1.8, 0.6))
-    for i in range(1, n):
-        if i % 2:
-            vy = rng.choice((-1.0, 1.0)) * rng.uniform(1.0, 1.6)
-            objs.append(TrackedObject(i, "pedestrian", 0.0, rng.uniform(20.0, 45.0), rng.uniform(-6.0, 6.0),
-                                      math.atan2(vy, 0.0), 0.0, vy, 0.5, 0.5))
-        else:
-            vx = rng.uniform(-1.5, 1.5)
-            objs.append(TrackedObject(i, "pedestrian", 0.0, rng.uniform(10.0, 60.0),
-                                      rng.choice((-1.0, 1.0)) * rng.uniform(3.5, 6.0), 0.0 if vx >= 0 else math.pi,
-                                      vx, 0.0, 0.5, 0.5))
-    return objs
-
-
-def record_sequence(n_obstacles: int, steps: int, params: HocbfParams, seed: int = 0,
-                    max_episodes: int = 500) -> tuple[list[Step], dict]:
-    """Closed-loop episodes (see the module docstring) until ``steps`` QP-solved steps are
-    collected; returns them and counts of what was left out (pass-through and fallback steps)."""
-    rng = np.random.default_rng(seed)
-    route = Route(np.array([[-50.0, 0.0], [2000.0, 0.0]]), 12.0)
-    lat = make_controller("lateral", "pure_pursuit", None)
-    lon = make_controller("longitudinal", "speed_pi", None)
-    filt = HocbfSafetyFilter(params)
-    seq: list[Step] = []
-    counts = {"episodes": 0, "steps_simulated": 0, "pass_through_steps": 0, "fallback_steps": 0}
-    while len(seq) < steps:
-        if counts["episodes"] >= max_episodes:
-            raise RuntimeError(f"{n_obstacles} obstacles: only {len(seq)} QP steps in {max_episodes} episodes")
-        counts["episodes"] += 1
-        v0 = rng.uniform(10.0, 15.0)
-        objs0 = episode_objects(rng, n_obstacles, v0)
-        for c in (lat, lon, filt):
-            c.reset()
-        x, y, psi, v, delta = 0.0, rng.uniform(-0.3, 0.3), rng.uniform(-0.02, 0.02), v0, 0.0
-        for k in range(EPISODE_STEPS):
-            t = k * DT_S
-            ego = EgoState(t, x, y, psi, v, v * math.tan(delta) / WHEELBASE_M, 0.0, delta)
-            objs = tuple(o.predicted(t) for o in objs0)
-            steer, _ = lat.update(ego, route)
-            accel, _ = lon.update(ego, v0, DT_S)
-            nominal = MotionCommand(accel, steer)
-            cmd, dbg = filt.update(ego, nominal, objs)
-            counts["steps_simulated"] += 1
-            status = int(dbg["qp_status"])
-            if status == 0:
-                counts["pass_through_steps"] += 1
-            elif status in SOLVED and not dbg["fallback"]:
-                seq.append(Step(ego, nominal, objs))
-                if len(seq) == steps:
-                    break
-            else:
-                counts["fallback_steps"] += 1
-            # kinematic single-track plant at the CG, steering and acceleration applied at once
-            delta = cmd.steer_rad
-            beta = math.atan(LR_M / WHEELBASE_M * math.tan(delta))
-            x += v * math.cos(psi + beta) * DT_S
-            y += v * math.sin(psi + beta) * DT_S
-            psi += v * math.cos(beta) * math.tan(delta) / WHEELBASE_M * DT_S
-            v = max(0.0, v + cmd.accel_mps2 * DT_S)
-    return seq, counts
-
-
-def qp_data(filt: HocbfSafetyFilter, step: Step) -> QpData:
-    """The QP the filter solves at ``step``, from its public model methods (rows scaled to unit
-    norm in z and zero rows left out, as ``HocbfSafetyFilter._assemble`` writes them)."""
-    p = filt.params
-    v = step.ego.speed_mps
-    rows = filt.barrier_rows(step.ego, filt.select_objects(step.ego, step.objects))
-    u_lo, u_hi = filt.input_bounds(v)
-    w_nom = yaw_rate_from_steer(step.nominal.steer_rad, v, p.wheelbase_m)
-    Px, q, scale = filt.cost(v, np.array([step.nominal.accel_mps2, w_nom]))
-    Gz = rows.G / scale
-    norm = np.hypot(Gz[:, 0], Gz[:, 1])
-    use = norm > ROW_NORM_EPS
-    return QpData(Px, q, Gz[use] / norm[use, None], rows.b[use] / norm[use], u_lo * scale, u_hi * scale,
-                  scale, u_lo, u_hi)
-
-
-def _all_rows(d: QpData) -> tuple[np.ndarray, np.ndarray]:
-    """Barrier rows and bounds as one system G z >= b: (k + 4, 2), (k + 4,)."""
-    eye = np.eye(2)
-    return np.vstack([d.G, eye, -eye]), np.concatenate([d.b, d.z_lo, -d.z_hi])
-
-
-def exact_qp_solution(d: QpData, tol: float = 1e-9) -> np.ndarray | None:
-    """Exact solution (2,) of the QP ``d`` (None if infeasible), independent of any solver.
-
-    P = diag(Px) has equal entries (2 W_a I), so the QP is the Euclidean projection of
-    z_0 = -q / Px onto the polygon {G z >= b, z_lo <= z <= z_hi}. The projection is z_0 itself,
-    the foot point of z_0 on one edge line, or a vertex (two lines meeting); every candidate is
-    enumerated (O(k^2)) and the nearest feasible one (rows held to ``tol`` relative) is returned."""
-    if abs(d.Px[0] - d.Px[1]) > 1e-12 * abs(d.Px[0]):
-        raise ValueError("exact_qp_solution needs an isotropic cost (Px[0] == Px[1])")
-    z0 = -d.q / d.Px
-    G, b = _all_rows(d)
-    feet = z0 - ((G @ z0 - b) / np.einsum("ij,ij->i", G, G))[:, None] * G
-    i, j = np.triu_indices(len(b), 1)
-    det = G[i, 0] * G[j, 1] - G[i, 1] * G[j, 0]
-    ok = np.abs(det) > 1e-12
-    i, j, det = i[ok], j[ok], det[ok]
-    vertices = np.column_stack(((b[i] * G[j, 1] - G[i, 1] * b[j]) / det, (G[i, 0] * b[j] - b[i] * G[j, 0]) / det))
-    cand = np.vstack([z0[None], feet, vertices])
-    feasible = np.all(cand @ G.T >= b - tol * (1.0 + np.abs(b)), axis=1)
-    if not feasible.any():
-        return None
-    cand = cand[feasible]
-    return cand[np.argmin(np.einsum("ij,ij->i", cand - z0, cand - z0))]
-
-
-def near_parallel_vertex(d: QpData, z: np.ndarray, tol: float = 1e-6) -> bool:
-    """True if at least two rows are active at ``z`` and two of them are within
-    ``NEAR_PARALLEL_DEG`` of parallel or antiparallel (a near-degenerate vertex)."""
-    G, b = _all_rows(d)
-    active = np.flatnonzero(G @ z - b <= tol * (1.0 + np.abs(b)))
-    if len(active) < 2:
-        return False
-    g = G[active] / np.linalg.norm(G[active], axis=1, keepdims=True)
-    cos = np.abs(g @ g.T)[np.triu_indices(len(active), 1)]
-    return bool(np.any(cos >= math.cos(math.radians(NEAR_PARALLEL_DEG))))
 
 
 # ----------------------------------------------------------------------------- the solvers
@@ -307,57 +141,6 @@ def time_filter(params: HocbfParams, seq: Sequence[Step], warmup: int) -> dict:
         gc.enable()
     return {"wall_ns": wall_ns, "cpu_ns": cpu_ns, "solve_ns": solve_ns, "u": u, "status": status,
             "n_active": n_active, "n_rows": filt.n_rows}
-
-
-class CvxpyRebuild:
-    """The common way: a new ``cp.Problem`` with a new ``cp.Variable`` every control step."""
-
-    def __init__(self, solver: str, solver_opts: dict) -> None:
-        self.solver, self.opts = solver, solver_opts
-
-    def solve(self, d: QpData) -> tuple[np.ndarray, str]:
-        z = cp.Variable(2)
-        cost = 0.5 * cp.quad_form(z, np.diag(d.Px)) + d.q @ z
-        prob = cp.Problem(cp.Minimize(cost), [d.G @ z >= d.b, z >= d.z_lo, z <= d.z_hi])
-        prob.solve(solver=self.solver, **self.opts)
-        return (np.full(2, np.nan) if z.value is None else np.asarray(z.value, dtype=float)), prob.status
-
-
-class CvxpyParam:
-    """cvxpy's best case: one DPP problem with parameters, built once, re-solved every step.
-
-    P = diag(Px) is the same at every step (2 W_a I, ``HocbfSafetyFilter.cost``), so it is a
-    constant; q (2,), the rows G (k_max, 2), b (k_max,) and the bounds are parameters. Rows beyond
-    the k rows in use are zero with b = -1e20 (never active), as the filter pads its A."""
-
-    def __init__(self, Px: np.ndarray, k_max: int, solver: str, solver_opts: dict) -> None:
-        self.k_max = k_max
-        self.z = cp.Variable(2)
-        self.q = cp.Parameter(2)
-        self.G = cp.Parameter((k_max, 2))
-        self.b = cp.Parameter(k_max)
-        self.lo = cp.Parameter(2)
-        self.hi = cp.Parameter(2)
-        cost = 0.5 * cp.sum(cp.multiply(Px, cp.square(self.z))) + self.q @ self.z
-        self.prob = cp.Problem(cp.Minimize(cost), [self.G @ self.z >= self.b, self.z >= self.lo,
-                                                   self.z <= self.hi])
-        if not self.prob.is_dpp():
-            raise RuntimeError("cvxpy problem is not DPP")
-        self.solver, self.opts = solver, solver_opts
-        self._G = np.zeros((k_max, 2))
-        self._b = np.full(k_max, UNUSED_ROW_B)
-
-    def solve(self, d: QpData) -> tuple[np.ndarray, str]:
-        k = len(d.b)
-        if k > self.k_max:
-            raise ValueError(f"{k} rows > k_max {self.k_max}")
-        self._G[:k], self._G[k:] = d.G, 0.0
-        self._b[:k], self._b[k:] = d.b, UNUSED_ROW_B
-        self.q.value, self.G.value, self.b.value = d.q, self._G, self._b
-        self.lo.value, self.hi.value = d.z_lo, d.z_hi
-        self.prob.solve(solver=self.solver, warm_start=True, **self.opts)
-        z = self.z.value
-        return (np.full(2, np.nan) if z is None else np.asarray(z, dtype=float)), self.prob.status
 
 
 def time_cvxpy(solve: Callable[[QpData], tuple[np.ndarray, str]], data: Sequence[QpData], warmup: int,
@@ -507,12 +290,7 @@ def run_benchmark(steps: int = 1000, obstacles: Sequence[int] = (1, 5, 10, 20), 
     one entry per obstacle count under ``"results"``."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    solvers = [s.upper() for s in cvxpy_solvers]
-    for s in solvers:
-        if s not in cp.installed_solvers():
-            raise ValueError(f"cvxpy solver {s!r} is not installed; installed: {cp.installed_solvers()}")
-    if "OSQP" not in solvers:
-        raise ValueError("cvxpy_solvers must include OSQP (the ratios are taken against it)")
+    solvers = _check_solvers(cvxpy_solvers)
     warm = warmup if warmup is not None else min(100, max(1, steps // 10))
     out = {"steps": steps, "dt_s": DT_S, "seed": seed, "cvxpy_version": cp.__version__,
            "osqp_version": osqp.__version__, "cvxpy_solvers": solvers, "results": []}
@@ -520,77 +298,117 @@ def run_benchmark(steps: int = 1000, obstacles: Sequence[int] = (1, 5, 10, 20), 
         if n_obs < 1:
             raise ValueError(f"obstacle counts must be >= 1, got {n_obs}")
         mo = max(n_obs, HocbfParams().max_objects) if max_objects is None else max(n_obs, max_objects)
-        params = HocbfParams(max_objects=mo)
-        t_start = time.perf_counter()
-        _progress(f"{n_obs} obstacles (max_objects {mo}): recording {steps} QP steps ...")
-        seq, counts = record_sequence(n_obs, steps, params, seed=seed + n_obs)
-        _progress(f"  {counts['episodes']} episodes; timing the filter ...")
-        filt = time_filter(replace(params, solver="osqp"), seq, warm)
-        _progress("  timing the filter's exact solver (compiled, and its numpy form) ...")
-        ex = time_filter(replace(params, solver="exact", exact_backend="c"), seq, warm)
-        ex_np = time_filter(replace(params, solver="exact", exact_backend="numpy"), seq, warm)
-        builder = HocbfSafetyFilter(replace(params, solver="osqp"))
-        data = [qp_data(builder, s) for s in seq]
-        exact = [exact_qp_solution(d) for d in data]
-        scale = np.array([d.scale for d in data])
-        u_exact = np.array([np.full(2, np.nan) if z is None else np.clip(z / d.scale, d.u_lo, d.u_hi)
-                            for z, d in zip(exact, data)])
-        solved = np.isin(filt["status"], SOLVED)
-        accurate = filt["status"] == 1
-        entry = {"obstacles": n_obs, "max_objects": mo, "rows": filt["n_rows"],
-                 "rows_in_use_max": int(max(len(d.b) for d in data)),
-                 "n_active_median": float(np.median(filt["n_active"])),
-                 "steps": len(seq), "qp_solved_steps": int(np.count_nonzero(solved)),
-                 "solved_inaccurate_steps": int(np.count_nonzero(filt["status"] == 2)),
-                 "exact_infeasible_steps": int(sum(z is None for z in exact)),
-                 "recording": counts,
-                 "osqp": _stats_us(filt["solve_ns"][solved]),
-                 "filter_update": _timing(filt["wall_ns"][solved], filt["cpu_ns"][solved]),
-                 "filter_vs_exact": _diffs(filt["u"], u_exact, scale, accurate),
-                 "filter_vs_exact_inaccurate_steps": _diffs(filt["u"], u_exact, scale, filt["status"] == 2),
-                 "cvxpy": {}}
-        for solver in solvers:
-            opts = _osqp_settings(params) if solver == "OSQP" else {}
-            variants = {"rebuild": CvxpyRebuild(solver, opts),
-                        "param": CvxpyParam(data[0].Px, filt["n_rows"] - 2, solver, opts)}
-            for name, variant in variants.items():
-                label = f"cvxpy-{name} {solver}"
-                _progress(f"  timing {label} ...")
-                res = time_cvxpy(variant.solve, data, min(warm, 20) if name == "rebuild" else warm, label)
-                u_c = np.array([np.clip(z / d.scale, d.u_lo, d.u_hi) for z, d in zip(res["z"], data)])
-                fig = _timing(res["wall_ns"][solved], res["cpu_ns"][solved])
-                fig.update(not_optimal_steps=int(np.count_nonzero(~res["optimal"])),
-                           ratio_median=fig["median_us"] / entry["osqp"]["median_us"],
-                           max_diff_to_filter=_diffs(u_c, filt["u"], scale, accurate & res["optimal"]),
-                           max_diff_to_exact=_diffs(u_c, u_exact, scale, res["optimal"]))
-                entry["cvxpy"][f"{name}_{solver.lower()}"] = fig
-        _progress("  OSQP diagnostics ...")
-        entry["osqp_diagnostics"] = osqp_diagnostics(data, exact, params, n_obs, warm)
-        ex_solved = ex["status"] == 1
-        entry["exact"] = _stats_us(ex["solve_ns"][ex_solved])
-        entry["exact_update"] = _timing(ex["wall_ns"][ex_solved], ex["cpu_ns"][ex_solved])
-        entry["exact_solved_steps"] = int(np.count_nonzero(ex_solved))
-        entry["exact_vs_exact"] = _diffs(ex["u"], u_exact, scale, ex_solved)
-        np_solved = ex_np["status"] == 1
-        entry["exact_numpy"] = _stats_us(ex_np["solve_ns"][np_solved])
-        entry["exact_numpy_update"] = _timing(ex_np["wall_ns"][np_solved], ex_np["cpu_ns"][np_solved])
-        entry["exact_numpy_solved_steps"] = int(np.count_nonzero(np_solved))
-        entry["exact_numpy_vs_exact"] = _diffs(ex_np["u"], u_exact, scale, np_solved)
-        entry["exact_ratio_median"] = {v: entry["cvxpy"][f"{v}_osqp"]["median_us"] / entry["exact"]["median_us"]
-                                       for v in ("rebuild", "param")}
-        osqp_ratios = [entry["cvxpy"][f"{v}_osqp"]["ratio_median"] for v in ("rebuild", "param")]
-        cpu_p99 = entry["osqp_diagnostics"]["filter"]["cpu_p99_us"]
-        entry["targets"] = {
-            "osqp_p99_under_100us": bool(entry["osqp"]["p99_us"] < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
-            # the same on thread CPU time (the replica of the filter's set-up): without preemption
-            "osqp_cpu_p99_under_100us": bool(cpu_p99 < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
-            "osqp_20x_faster_than_cvxpy_median": bool(min(osqp_ratios) >= SPEEDUP_TARGET),
-            "exact_p99_under_100us": bool(entry["exact"]["p99_us"] < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
-            "exact_20x_faster_than_cvxpy_median": bool(min(entry["exact_ratio_median"].values()) >= SPEEDUP_TARGET)}
-        entry["wall_time_s"] = time.perf_counter() - t_start
-        out["results"].append(entry)
-        _progress(f"  done in {entry['wall_time_s']:.1f} s")
+        out["results"].append(_run_obstacle_count(n_obs, mo, steps, solvers, seed, warm))
     return out
+
+
+def _check_solvers(cvxpy_solvers: Sequence[str]) -> list[str]:
+    """The cvxpy solver names, upper case; each must be installed and OSQP among them."""
+    solvers = [s.upper() for s in cvxpy_solvers]
+    for s in solvers:
+        if s not in cp.installed_solvers():
+            raise ValueError(f"cvxpy solver {s!r} is not installed; installed: {cp.installed_solvers()}")
+    if "OSQP" not in solvers:
+        raise ValueError("cvxpy_solvers must include OSQP (the ratios are taken against it)")
+    return solvers
+
+
+def _run_obstacle_count(n_obs: int, mo: int, steps: int, solvers: Sequence[str], seed: int, warm: int) -> dict:
+    """One entry of ``"results"``: record the sequence for ``n_obs`` obstacles (filter
+    ``max_objects`` ``mo``), time the filter, its exact solver and every cvxpy variant, compare
+    the solutions and check the targets."""
+    params = HocbfParams(max_objects=mo)
+    t_start = time.perf_counter()
+    _progress(f"{n_obs} obstacles (max_objects {mo}): recording {steps} QP steps ...")
+    seq, counts = record_sequence(n_obs, steps, params, seed=seed + n_obs)
+    _progress(f"  {counts['episodes']} episodes; timing the filter ...")
+    filt = time_filter(replace(params, solver="osqp"), seq, warm)
+    _progress("  timing the filter's exact solver (compiled, and its numpy form) ...")
+    ex = time_filter(replace(params, solver="exact", exact_backend="c"), seq, warm)
+    ex_np = time_filter(replace(params, solver="exact", exact_backend="numpy"), seq, warm)
+    builder = HocbfSafetyFilter(replace(params, solver="osqp"))
+    data = [qp_data(builder, s) for s in seq]
+    exact = [exact_qp_solution(d) for d in data]
+    scale = np.array([d.scale for d in data])
+    u_exact = np.array([np.full(2, np.nan) if z is None else np.clip(z / d.scale, d.u_lo, d.u_hi)
+                        for z, d in zip(exact, data)])
+    solved = np.isin(filt["status"], SOLVED)
+    accurate = filt["status"] == 1
+    entry = {"obstacles": n_obs, "max_objects": mo, "rows": filt["n_rows"],
+             "rows_in_use_max": int(max(len(d.b) for d in data)),
+             "n_active_median": float(np.median(filt["n_active"])),
+             "steps": len(seq), "qp_solved_steps": int(np.count_nonzero(solved)),
+             "solved_inaccurate_steps": int(np.count_nonzero(filt["status"] == 2)),
+             "exact_infeasible_steps": int(sum(z is None for z in exact)),
+             "recording": counts,
+             "osqp": _stats_us(filt["solve_ns"][solved]),
+             "filter_update": _timing(filt["wall_ns"][solved], filt["cpu_ns"][solved]),
+             "filter_vs_exact": _diffs(filt["u"], u_exact, scale, accurate),
+             "filter_vs_exact_inaccurate_steps": _diffs(filt["u"], u_exact, scale, filt["status"] == 2),
+             "cvxpy": {}}
+    for solver in solvers:
+        entry["cvxpy"].update(_time_cvxpy_solver(solver, params, data, filt, u_exact, scale, warm,
+                                                 entry["osqp"]["median_us"]))
+    _progress("  OSQP diagnostics ...")
+    entry["osqp_diagnostics"] = osqp_diagnostics(data, exact, params, n_obs, warm)
+    entry.update(_exact_figures(ex, ex_np, u_exact, scale))
+    entry["exact_ratio_median"] = {v: entry["cvxpy"][f"{v}_osqp"]["median_us"] / entry["exact"]["median_us"]
+                                   for v in ("rebuild", "param")}
+    entry["targets"] = _targets(entry, n_obs)
+    entry["wall_time_s"] = time.perf_counter() - t_start
+    _progress(f"  done in {entry['wall_time_s']:.1f} s")
+    return entry
+
+
+def _time_cvxpy_solver(solver: str, params: HocbfParams, data: Sequence[QpData], filt: dict, u_exact: np.ndarray,
+                       scale: np.ndarray, warm: int, osqp_median_us: float) -> dict:
+    """The figures of the two cvxpy variants ("rebuild", "param") with ``solver``, keyed
+    ``{variant}_{solver}``; ratios against the filter's OSQP median ``osqp_median_us``."""
+    solved = np.isin(filt["status"], SOLVED)
+    accurate = filt["status"] == 1
+    opts = _osqp_settings(params) if solver == "OSQP" else {}
+    variants = {"rebuild": CvxpyRebuild(solver, opts),
+                "param": CvxpyParam(data[0].Px, filt["n_rows"] - 2, solver, opts)}
+    figures = {}
+    for name, variant in variants.items():
+        label = f"cvxpy-{name} {solver}"
+        _progress(f"  timing {label} ...")
+        res = time_cvxpy(variant.solve, data, min(warm, 20) if name == "rebuild" else warm, label)
+        u_c = np.array([np.clip(z / d.scale, d.u_lo, d.u_hi) for z, d in zip(res["z"], data)])
+        fig = _timing(res["wall_ns"][solved], res["cpu_ns"][solved])
+        fig.update(not_optimal_steps=int(np.count_nonzero(~res["optimal"])),
+                   ratio_median=fig["median_us"] / osqp_median_us,
+                   max_diff_to_filter=_diffs(u_c, filt["u"], scale, accurate & res["optimal"]),
+                   max_diff_to_exact=_diffs(u_c, u_exact, scale, res["optimal"]))
+        figures[f"{name}_{solver.lower()}"] = fig
+    return figures
+
+
+def _exact_figures(ex: dict, ex_np: dict, u_exact: np.ndarray, scale: np.ndarray) -> dict:
+    """Times and agreement of the filter's exact solver, compiled (``ex``) and numpy (``ex_np``)."""
+    ex_solved = ex["status"] == 1
+    np_solved = ex_np["status"] == 1
+    return {"exact": _stats_us(ex["solve_ns"][ex_solved]),
+            "exact_update": _timing(ex["wall_ns"][ex_solved], ex["cpu_ns"][ex_solved]),
+            "exact_solved_steps": int(np.count_nonzero(ex_solved)),
+            "exact_vs_exact": _diffs(ex["u"], u_exact, scale, ex_solved),
+            "exact_numpy": _stats_us(ex_np["solve_ns"][np_solved]),
+            "exact_numpy_update": _timing(ex_np["wall_ns"][np_solved], ex_np["cpu_ns"][np_solved]),
+            "exact_numpy_solved_steps": int(np.count_nonzero(np_solved)),
+            "exact_numpy_vs_exact": _diffs(ex_np["u"], u_exact, scale, np_solved)}
+
+
+def _targets(entry: dict, n_obs: int) -> dict:
+    """The targets of the module docstring, met or not (None where they do not apply)."""
+    osqp_ratios = [entry["cvxpy"][f"{v}_osqp"]["ratio_median"] for v in ("rebuild", "param")]
+    cpu_p99 = entry["osqp_diagnostics"]["filter"]["cpu_p99_us"]
+    return {
+        "osqp_p99_under_100us": bool(entry["osqp"]["p99_us"] < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
+        # the same on thread CPU time (the replica of the filter's set-up): without preemption
+        "osqp_cpu_p99_under_100us": bool(cpu_p99 < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
+        "osqp_20x_faster_than_cvxpy_median": bool(min(osqp_ratios) >= SPEEDUP_TARGET),
+        "exact_p99_under_100us": bool(entry["exact"]["p99_us"] < OSQP_TARGET_P99_US) if n_obs <= 5 else None,
+        "exact_20x_faster_than_cvxpy_median": bool(min(entry["exact_ratio_median"].values()) >= SPEEDUP_TARGET)}
 
 
 def format_table(out: dict) -> str:

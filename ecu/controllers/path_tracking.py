@@ -13,7 +13,7 @@ path point, psi_p(s) path heading, rho(s) path curvature):
     l_s     = max(K V, l_min)   preview distance (K, l_min: the design table's spec)  [m]
     y_geo   lateral error of the preview point (x + l_s cos psi, y + l_s sin psi)     [m]
     y_tan   = e + l_s sin(dpsi): deviation of the preview point from the path tangent, the
-              y_s of the linear model (eq. 3.1, ``ecu.design.pid_parameter_space``)   [m]
+              y_s of the linear model (eq. 3.1, ``ecu.design.lateral_model``)         [m]
     y_c     = y_geo + o(rho(s)),  o(rho) = (l_s^2 / 2 + l_s beta_rho(V)) rho: the controlled
               preview error. A car running exactly on a circle of curvature rho sees
               y_geo = -o(rho): its preview point lies outside the circle (l_s^2 rho / 2) and, as
@@ -99,7 +99,9 @@ from scipy.signal import cont2discrete, tf2ss
 
 from runtime.angles import wrap_angle
 from ecu.controllers import check_finite_fields, params_from_dict
+from ecu.design import lateral_model
 from ecu.design import pid_parameter_space as design
+from ecu.design.d_stability import DesignSpec
 from ecu.interfaces import EgoState, Route
 from ecu.path import ReferencePath
 
@@ -210,9 +212,9 @@ class Washout:
         return out
 
 
-def q_over_yaw_rate_plant(bandwidth_radps: float, speed_mps: float, vehicle=design.VEHICLE):
+def q_over_yaw_rate_plant(bandwidth_radps: float, speed_mps: float, vehicle=lateral_model.VEHICLE):
     """(num, den) of Q(s) / G_r(s) = w^2 D_r(s) / ((s + w)^2 N_r(s)) (strictly proper)."""
-    num_r, den_r = design.steer_to_yaw_rate_tf(speed_mps, vehicle)
+    num_r, den_r = lateral_model.steer_to_yaw_rate_tf(speed_mps, vehicle)
     w = float(bandwidth_radps)
     return np.polymul([w * w], den_r), np.polymul(np.polymul([1.0, w], [1.0, w]), num_r)
 
@@ -303,7 +305,7 @@ class _Pid:
 class _NominalModel:
     """Eq. 3.1 at the current speed, discretised exactly (ZOH) and cached per 0.05 m/s."""
 
-    def __init__(self, spec: design.DesignSpec, dt_s: float) -> None:
+    def __init__(self, spec: DesignSpec, dt_s: float) -> None:
         self.spec = spec
         self.dt = dt_s
         self.v_key: float | None = None
@@ -316,13 +318,13 @@ class _NominalModel:
             return
         self.v_key = key
         v = max(key, 0.05)
-        a, b, e = design.path_tracking_model(v, self.spec.preview_m(v), self.spec.vehicle)
+        a, b, e = lateral_model.path_tracking_model(v, self.spec.preview_m(v), self.spec.vehicle)
         aug = np.zeros((6, 6))
         aug[:4, :4], aug[:4, 4], aug[:4, 5] = a, b, e
         m = expm(aug * self.dt)
         self.phi, self.g_u, self.g_rho = m[:4, :4], m[:4, 4].copy(), m[:4, 5].copy()
         # steady-state side slip per yaw rate of the chassis (to start the model consistently)
-        num_r, _ = design.steer_to_yaw_rate_tf(v, self.spec.vehicle)
+        num_r, _ = lateral_model.steer_to_yaw_rate_tf(v, self.spec.vehicle)
         n_beta0 = a[0, 1] * b[1] - a[1, 1] * b[0]
         self.beta_per_r = float(n_beta0 / num_r[-1])
 
@@ -460,7 +462,7 @@ class PidPathTracker:
 
     def _offset_per_curvature(self, speed: float, preview: float) -> float:
         """o / rho = l_s^2 / 2 + l_s beta_rho(V) [m^2]: the steady-state preview error per curvature."""
-        return 0.5 * preview * preview + preview * design.sideslip_per_curvature_m(speed, self.vehicle)
+        return 0.5 * preview * preview + preview * lateral_model.sideslip_per_curvature_m(speed, self.vehicle)
 
     def _feedforward(self, speed: float, rho: float) -> float:
         if not self.params.curvature_feedforward:

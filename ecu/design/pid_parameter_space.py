@@ -4,7 +4,9 @@ Offline design code; the ECU only reads :data:`GAIN_TABLE` (through :func:`gains
 model functions. ``python -m ecu.design.pid_parameter_space`` runs the design and prints the new
 table; ``--write`` puts it into this module (the generated block below), ``--check`` exits 1 when
 the shipped table differs, ``--markdown`` prints the shipped table for the docs. Units: SI,
-angles in rad, gains from metres of preview error to rad of steer.
+angles in rad, gains from metres of preview error to rad of steer. The model (eq. 3.1) is in
+``ecu.design.lateral_model``, the D-stability region, the closed loop and its parameter-space
+boundaries in ``ecu.design.d_stability``; both are re-exported here.
 
 Model (eq. 3.1): linear single-track vehicle at constant speed V with linear tyres, plus the path
 error kinematics at the preview distance l_s = K V (K = ``preview_time_s``, floored at
@@ -69,266 +71,19 @@ margin of the PID loop alone (min over the gain crossovers of phase margin / cro
 from __future__ import annotations
 
 import argparse
-import math
 import pprint
 import re
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-
-# ---------------------------------------------------------------------------------------------
-# vehicle and model (eq. 3.1)
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class LateralVehicle:
-    """Seed table 3.2 (stiffnesses per axle) and the steering limit of table 4.3."""
-
-    mass_kg: float = 3000.0
-    yaw_inertia_kgm2: float = 5113.0
-    cornering_stiffness_front_Npr: float = 3.0e5
-    cornering_stiffness_rear_Npr: float = 3.0e5
-    lf_m: float = 2.0
-    lr_m: float = 2.0
-    steer_max_rad: float = 0.7
-
-    @property
-    def wheelbase_m(self) -> float:
-        return self.lf_m + self.lr_m
-
-    @property
-    def understeer_gradient_rads2pm(self) -> float:
-        """K_us in delta = L rho + K_us V^2 rho (rad per m/s^2); 0 for the seed's neutral-steer data."""
-        return self.mass_kg / self.wheelbase_m * (self.lr_m / self.cornering_stiffness_front_Npr
-                                                  - self.lf_m / self.cornering_stiffness_rear_Npr)
-
-
-VEHICLE = LateralVehicle()
-
-
-def path_tracking_model(speed_mps: float, preview_m: float, vehicle: LateralVehicle = VEHICLE):
-    """(A (4, 4), B (4,), E (4,)) of eq. 3.1 with states [beta, r, dpsi, y_s], input delta_f and
-    disturbance rho_ref; the output y_s is the last state. ``speed_mps`` must be > 0."""
-    v = float(speed_mps)
-    if not v > 0.0:
-        raise ValueError(f"the path-tracking model needs a speed > 0, got {speed_mps}")
-    m, iz = vehicle.mass_kg, vehicle.yaw_inertia_kgm2
-    cf, cr = vehicle.cornering_stiffness_front_Npr, vehicle.cornering_stiffness_rear_Npr
-    lf, lr, ls = vehicle.lf_m, vehicle.lr_m, float(preview_m)
-    a = np.array([
-        [-(cf + cr) / (m * v), -1.0 + (cr * lr - cf * lf) / (m * v * v), 0.0, 0.0],
-        [(cr * lr - cf * lf) / iz, -(cf * lf * lf + cr * lr * lr) / (iz * v), 0.0, 0.0],
-        [0.0, 1.0, 0.0, 0.0],
-        [v, ls, v, 0.0],
-    ])
-    b = np.array([cf / (m * v), cf * lf / iz, 0.0, 0.0])
-    e = np.array([0.0, 0.0, -v, -ls * v])
-    return a, b, e
-
-
-def _chassis(speed_mps: float, vehicle: LateralVehicle):
-    a, b, _ = path_tracking_model(speed_mps, 0.0, vehicle)
-    return a[:2, :2], b[:2]
-
-
-def steer_to_yaw_rate_tf(speed_mps: float, vehicle: LateralVehicle = VEHICLE):
-    """(num, den) of G_r(s) = r / delta_f (numpy polynomial coefficients, highest power first):
-    relative degree 1, zero at -(a21 b1 - a11 b2) / b2 < 0."""
-    a, b = _chassis(speed_mps, vehicle)
-    den = np.array([1.0, -(a[0, 0] + a[1, 1]), a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]])
-    num = np.array([b[1], a[1, 0] * b[0] - a[0, 0] * b[1]])
-    return num, den
-
-
-def sideslip_per_curvature_m(speed_mps: float, vehicle: LateralVehicle = VEHICLE) -> float:
-    """beta_ss / rho [m]: the CG side slip on a steady circle of curvature rho at ``speed_mps``
-    (lr - m lf V^2 / (Cr L) for the single-track model), from eq. 3.1's chassis rows."""
-    a, b = _chassis(speed_mps, vehicle)
-    n_beta0 = a[0, 1] * b[1] - a[1, 1] * b[0]   # beta / delta at DC times D(0)
-    n_r0 = a[1, 0] * b[0] - a[0, 0] * b[1]      # r / delta at DC times D(0)
-    return float(n_beta0 / n_r0) * float(speed_mps)
-
-
-def steer_to_preview_error_tf(speed_mps: float, preview_m: float, vehicle: LateralVehicle = VEHICLE):
-    """(num, den) of G(s) = y_s / delta_f = N(s) / (s^2 D(s)): num of degree 2, den of degree 4."""
-    a, b = _chassis(speed_mps, vehicle)
-    v, ls = float(speed_mps), float(preview_m)
-    d = np.array([1.0, -(a[0, 0] + a[1, 1]), a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]])
-    # beta / delta and r / delta over D(s)
-    n_beta = np.array([b[0], a[0, 1] * b[1] - a[1, 1] * b[0]])
-    n_r = np.array([b[1], a[1, 0] * b[0] - a[0, 0] * b[1]])
-    # s^2 y_s = V s beta + (l_s s + V) r
-    num = np.polyadd(np.polymul([v, 0.0], n_beta), np.polymul([ls, v], n_r))
-    den = np.polymul(d, [1.0, 0.0, 0.0])
-    return num, den
-
-
-# ---------------------------------------------------------------------------------------------
-# D-stability region and closed loop
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DStabilityRegion:
-    """Gamma(V) = {Re s <= -sigma(V)} and {damping >= zeta_min}, with
-    sigma(V) = sigma_1ps min(1, V / full_decay_speed_mps): below that speed the required decay is
-    one of distance (e^-1 per full_decay_speed_mps / sigma_1ps metres travelled), not of time."""
-
-    sigma_1ps: float = 1.0
-    zeta_min: float = 0.6
-    full_decay_speed_mps: float = 10.0
-
-    def sigma(self, speed_mps: float) -> float:
-        return self.sigma_1ps * min(1.0, abs(float(speed_mps)) / self.full_decay_speed_mps)
-
-    def contains(self, poles: np.ndarray, speed_mps: float, axis: int = -1) -> np.ndarray:
-        """True where every pole along ``axis`` lies in Gamma(speed) (1e-9 relative tolerance)."""
-        p = np.asarray(poles)
-        re, im = p.real, np.abs(p.imag)
-        tol = 1e-9 * np.maximum(1.0, np.abs(p))
-        slope = math.tan(math.acos(self.zeta_min))
-        inside = (re <= -self.sigma(speed_mps) + tol) & (im <= -re * slope + tol)
-        return np.all(inside, axis=axis)
-
-    def margin(self, poles: np.ndarray) -> tuple[float, float]:
-        """(spectral abscissa max Re s, smallest damping) of ``poles``."""
-        p = np.asarray(poles)
-        zeta = -p.real / np.maximum(np.abs(p), 1e-300)
-        return float(np.max(p.real)), float(np.min(zeta))
-
-
-@dataclass(frozen=True)
-class DesignSpec:
-    """Everything the gain table depends on."""
-
-    speeds_mps: tuple[float, ...] = (5.0, 7.5, 10.0, 12.5, 15.0, 17.5, 20.0, 22.5, 25.0, 30.0)
-    preview_time_s: float = 0.5        # K in l_s = K V
-    preview_min_m: float = 2.0
-    derivative_filter_s: float = 0.05  # tau_d
-    region: DStabilityRegion = field(default_factory=DStabilityRegion)
-    kd_candidates: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)  # normalised kd_n [s]
-    gain_min: float = 0.1      # normalised gain grid (kp_n [1], ki_n [1/s]), see gain_scale
-    gain_max: float = 300.0
-    grid_points: int = 97
-    margin: float = 0.1
-    vehicle: LateralVehicle = field(default_factory=LateralVehicle)
-
-    def preview_m(self, speed_mps: float) -> float:
-        return max(self.preview_time_s * abs(float(speed_mps)), self.preview_min_m)
-
-
-SPEC = DesignSpec()
-
-
-def _loop_polys(speed_mps: float, spec: DesignSpec):
-    """(P0, P1, P2, PKd) with p(s) = P0 + Kp P1 + Ki P2 + Kd PKd, all of degree 6 (7 coefficients)."""
-    num, den = steer_to_preview_error_tf(speed_mps, spec.preview_m(speed_mps), spec.vehicle)
-    tau = spec.derivative_filter_s
-
-    def pad(p):
-        p = np.atleast_1d(np.asarray(p, dtype=float))
-        return np.concatenate((np.zeros(7 - len(p)), p))
-
-    p0 = pad(np.polymul(den, [tau, 1.0, 0.0]))
-    p1 = pad(np.polymul(num, [tau, 1.0, 0.0]))
-    p2 = pad(np.polymul(num, [tau, 1.0]))
-    pkd = pad(np.polymul(num, [1.0, 0.0, 0.0]))
-    return p0, p1, p2, pkd
-
-
-def closed_loop_polynomial(speed_mps: float, kp: float, ki: float, kd: float, spec: DesignSpec = SPEC) -> np.ndarray:
-    """Coefficients (highest power first, degree 6) of the delay-free closed loop's p(s)."""
-    p0, p1, p2, pkd = _loop_polys(speed_mps, spec)
-    return p0 + kp * p1 + ki * p2 + kd * pkd
-
-
-def closed_loop_poles(speed_mps: float, kp, ki, kd: float, spec: DesignSpec = SPEC) -> np.ndarray:
-    """Poles of the delay-free closed loop; ``kp``, ``ki`` may be arrays of one shape (-> (..., 6))."""
-    p0, p1, p2, pkd = _loop_polys(speed_mps, spec)
-    kp_a, ki_a = np.broadcast_arrays(np.asarray(kp, dtype=float), np.asarray(ki, dtype=float))
-    coeffs = p0 + kp_a[..., None] * p1 + ki_a[..., None] * p2 + kd * pkd
-    coeffs = coeffs / coeffs[..., :1]
-    comp = np.zeros(coeffs.shape[:-1] + (6, 6))
-    comp[..., 0, :] = -coeffs[..., 1:]
-    comp[..., np.arange(1, 6), np.arange(0, 5)] = 1.0
-    return np.linalg.eigvals(comp)
-
-
-def gain_scale(speed_mps: float, spec: DesignSpec = SPEC) -> float:
-    """L / V^2 [s^2/m]: physical gain = normalised gain * L / V^2 (the loop gain of G(s) grows
-    as V^2 / L, so the normalised gains of a D-stable design change slowly with speed)."""
-    return spec.vehicle.wheelbase_m / float(speed_mps) ** 2
-
-
-def gain_grid(spec: DesignSpec = SPEC) -> np.ndarray:
-    return np.geomspace(spec.gain_min, spec.gain_max, spec.grid_points)
-
-
-def admissible_mask(speed_mps: float, kd: float, spec: DesignSpec = SPEC,
-                    kp_grid: np.ndarray | None = None, ki_grid: np.ndarray | None = None) -> np.ndarray:
-    """Boolean (len(ki_grid), len(kp_grid)): the delay-free closed loop at ``speed_mps`` is D-stable."""
-    kps = gain_grid(spec) if kp_grid is None else np.asarray(kp_grid, dtype=float)
-    kis = gain_grid(spec) if ki_grid is None else np.asarray(ki_grid, dtype=float)
-    kp_m, ki_m = np.meshgrid(kps, kis)
-    return spec.region.contains(closed_loop_poles(speed_mps, kp_m, ki_m, kd, spec), speed_mps)
-
-
-def boundary_curves(speed_mps: float, kd: float, spec: DesignSpec = SPEC, n: int = 400) -> dict[str, np.ndarray]:
-    """The boundary of Gamma mapped into the (Kp, Ki) plane (parameter-space approach).
-
-    Returns arrays of shape (n, 3) with columns (Kp, Ki, parameter): ``vertical`` for
-    s = -sigma + j w, w in (0, w_c] (w_c where the line meets the sector), ``sector`` for
-    s = rho (-zeta + j sqrt(1 - zeta^2)), rho in [sigma / zeta, 60 sigma / zeta], and
-    ``real_root`` (n, 3) for the line P0(-sigma) + Kp P1(-sigma) + Ki P2(-sigma) = 0 (third
-    column Kp again). At each complex point, p(s) = 0 is two real equations, linear in (Kp, Ki).
-    """
-    p0, p1, p2, pkd = _loop_polys(speed_mps, spec)
-    base = p0 + kd * pkd
-    sigma, zeta = spec.region.sigma(speed_mps), spec.region.zeta_min
-    wc = sigma * math.tan(math.acos(zeta))
-
-    def solve(s: np.ndarray) -> np.ndarray:
-        a0, a1, a2 = np.polyval(base, s), np.polyval(p1, s), np.polyval(p2, s)
-        det = a1.real * a2.imag - a2.real * a1.imag
-        kp = (-a0.real * a2.imag + a2.real * a0.imag) / det
-        ki = (-a1.real * a0.imag + a0.real * a1.imag) / det
-        return np.column_stack((kp, ki))
-
-    w = np.linspace(wc / n, wc, n)
-    vertical = np.column_stack((solve(-sigma + 1j * w), w))
-    rho = np.geomspace(sigma / zeta, 60.0 * sigma / zeta, n)
-    sector = np.column_stack((solve(rho * complex(-zeta, math.sqrt(1.0 - zeta * zeta))), rho))
-    b0, b1, b2 = np.polyval(base, -sigma), np.polyval(p1, -sigma), np.polyval(p2, -sigma)
-    kp_line = np.geomspace(spec.gain_min, spec.gain_max, n)
-    real_root = np.column_stack((kp_line, -(b0 + kp_line * b1) / b2, kp_line))
-    return {"vertical": vertical, "sector": sector, "real_root": real_root}
-
-
-def delay_margin_s(speed_mps: float, kp: float, ki: float, kd: float, spec: DesignSpec = SPEC) -> float:
-    """Largest input delay the delay-free PID loop L = C G tolerates: min over the gain crossovers
-    w_c of (phase margin at w_c) / w_c (frequency grid 1e-2..1e3 rad/s, refined by bisection)."""
-    num, den = steer_to_preview_error_tf(speed_mps, spec.preview_m(speed_mps), spec.vehicle)
-    tau = spec.derivative_filter_s
-
-    def loop(w):
-        s = 1j * np.asarray(w)
-        return (kp + ki / s + kd * s / (tau * s + 1.0)) * np.polyval(num, s) / np.polyval(den, s)
-
-    w = np.geomspace(1e-2, 1e3, 20000)
-    mag = np.abs(loop(w)) - 1.0
-    best = math.inf
-    for i in np.nonzero(np.sign(mag[:-1]) != np.sign(mag[1:]))[0]:
-        lo, hi = w[i], w[i + 1]
-        for _ in range(60):
-            mid = math.sqrt(lo * hi)
-            if np.sign(abs(loop(mid)) - 1.0) == np.sign(mag[i]):
-                lo = mid
-            else:
-                hi = mid
-        wc = math.sqrt(lo * hi)
-        pm = (math.pi + float(np.angle(loop(wc)))) % (2.0 * math.pi)
-        best = min(best, pm / wc)
-    return best
+from ecu.design.d_stability import (SPEC, DesignSpec, DStabilityRegion, admissible_mask, boundary_curves,
+                                    closed_loop_polynomial, closed_loop_poles, delay_margin_s, gain_grid,
+                                    gain_scale)
+from ecu.design.lateral_model import (VEHICLE, LateralVehicle, path_tracking_model, sideslip_per_curvature_m,
+                                      steer_to_preview_error_tf, steer_to_yaw_rate_tf)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -662,6 +417,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(_render(table))
     return 0
+
+
+# with the model (ecu.design.lateral_model) and the closed loop (ecu.design.d_stability) re-exported
+__all__ = ["LateralVehicle", "VEHICLE", "path_tracking_model", "steer_to_yaw_rate_tf", "sideslip_per_curvature_m",
+           "steer_to_preview_error_tf", "DStabilityRegion", "DesignSpec", "SPEC", "closed_loop_polynomial",
+           "closed_loop_poles", "gain_scale", "gain_grid", "admissible_mask", "boundary_curves", "delay_margin_s",
+           "robust_speeds", "design_gain_table", "GAIN_TABLE", "gains_at", "spec_from_table", "format_table", "main"]
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ One run writes into its folder:
   episode (as the seed's figs. 4.11 and 4.22);
 - ``checkpoints/step_XXXXXXXX.pt``: torch state dicts (online and target nets, Adam) every
   ``checkpoint_every`` steps and at the end;
-- ``policy.npz``: the final online net for :class:`~ecu.learning.agents.NumpyPolicy`;
+- ``policy.npz``: the final online net for :class:`~ecu.policy.NumpyPolicy`;
 - ``model_card.json`` and ``model_card.md``: settings, seed, CPU time, curves, inference time and
   the evaluation (:mod:`ecu.learning.evaluate`) when one was run.
 
@@ -122,8 +122,7 @@ class _Progress:
 
 def train(opts: TrainOptions) -> TrainResult:
     """Train, log, plot, export and write the model card (see the module docstring)."""
-    import torch
-    from ecu.learning.agents import DQNAgent, ReplayBuffer, agent_config, epsilon_at, seed_everything
+    from ecu.learning.agents import agent_config, seed_everything
 
     config = agent_config(opts.preset, opts.overrides)
     env_id = resolve_task(opts.task)
@@ -132,91 +131,159 @@ def train(opts: TrainOptions) -> TrainResult:
     seed_everything(opts.seed)
     env = make_env(opts.task, **dict(opts.env_kwargs))
     try:
-        obs_shape, n_actions = check_spaces(env)
-        make_output_dir(out, "training run", opts.replace)
-        (out / "checkpoints").mkdir(exist_ok=True)
-        rng = np.random.default_rng(opts.seed)
-        agent = DQNAgent(obs_shape, n_actions, config, opts.seed)
-        buffer = ReplayBuffer(config.buffer_size, agent.obs_dim)
-        progress = _Progress(opts.progress, opts.steps)
-
-        losses = np.zeros(opts.steps, np.float64)
-        n_learn = 0
-        episodes: list[dict] = []
-        ep_rewards: list[float] = []
-        ep_reward, ep_steps, ep_loss, ep_q, ep_learn = 0.0, 0, 0.0, 0.0, 0
-        win_loss: list[float] = []
-        win_q: list[float] = []
-        checkpoints: list[str] = []
-
-        with open(out / "episodes.csv", "w", newline="") as f_ep, open(out / "learning.csv", "w", newline="") as f_ln:
-            ep_log = csv.DictWriter(f_ep, EPISODE_FIELDS)
-            ep_log.writeheader()
-            ln_log = csv.DictWriter(f_ln, LEARNING_FIELDS)
-            ln_log.writeheader()
-
-            obs, _ = env.reset(seed=opts.seed)
-            env.action_space.seed(opts.seed)
-            cpu0, wall0 = time.process_time(), time.perf_counter()
-            for step in range(opts.steps):
-                eps = epsilon_at(config, step)
-                action = agent.act(obs, eps, rng)
-                next_obs, reward, terminated, truncated, info = env.step(action)
-                buffer.add(obs, action, reward, next_obs, terminated)
-                ep_reward += float(reward)
-                ep_steps += 1
-                done_steps = step + 1
-
-                if (done_steps >= config.warmup_steps and done_steps % config.train_every == 0
-                        and len(buffer) >= config.batch_size):
-                    loss, q = agent.learn(buffer.sample(config.batch_size, rng))
-                    losses[n_learn] = loss
-                    n_learn += 1
-                    ep_loss += loss
-                    ep_q += q
-                    ep_learn += 1
-                    win_loss.append(loss)
-                    win_q.append(q)
-                    if len(win_loss) == opts.log_every:
-                        ln_log.writerow({"learn_step": n_learn, "env_step": done_steps,
-                                         "loss_mean": f"{np.mean(win_loss):.6g}", "loss_min": f"{min(win_loss):.6g}",
-                                         "loss_max": f"{max(win_loss):.6g}", "mean_q": f"{np.mean(win_q):.6g}",
-                                         "epsilon": f"{eps:.4f}"})
-                        win_loss.clear()
-                        win_q.clear()
-
-                if terminated or truncated:
-                    row = {"episode": len(episodes) + 1, "end_step": done_steps, "reward": ep_reward,
-                           "steps": ep_steps, "loss_mean": ep_loss / ep_learn if ep_learn else math.nan,
-                           "mean_q": ep_q / ep_learn if ep_learn else math.nan, "epsilon": eps,
-                           "success": _flag(info, "success"), "collision": _flag(info, "collision"),
-                           "terminated": int(terminated), "truncated": int(truncated)}
-                    episodes.append(row)
-                    ep_rewards.append(ep_reward)
-                    ep_log.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-                    ep_reward, ep_steps, ep_loss, ep_q, ep_learn = 0.0, 0, 0.0, 0.0, 0
-                    obs, _ = env.reset()
-                else:
-                    obs = next_obs
-
-                if done_steps % opts.checkpoint_every == 0 or done_steps == opts.steps:
-                    path = out / "checkpoints" / f"step_{done_steps:08d}.pt"
-                    torch.save({**agent.state_dict(), "step": done_steps, "seed": opts.seed, "env_id": env_id}, path)
-                    checkpoints.append(str(path.relative_to(out)))
-                progress(done_steps, len(episodes), ep_rewards, eps,
-                         done_steps / max(time.perf_counter() - wall0, 1e-9), final=done_steps == opts.steps)
-            cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
+        session = _set_up(opts, config, env_id, out, env)
+        run = _step_loop(session, env)
     finally:
         env.close()
+    return _export(session, run)
 
-    losses = losses[:n_learn]
+
+@dataclass
+class _Session:
+    """What the set-up of a training run hands to the step loop and the export."""
+
+    opts: TrainOptions
+    config: Any
+    env_id: str
+    out: Path
+    obs_shape: tuple
+    n_actions: int
+    rng: np.random.Generator
+    agent: Any
+    buffer: Any
+
+
+@dataclass
+class _Run:
+    """What the step loop leaves: the losses (the first ``n_learn`` entries are used), the
+    episode rows, the checkpoint paths (relative to the run's folder) and the times."""
+
+    losses: np.ndarray
+    n_learn: int = 0
+    episodes: list[dict] = field(default_factory=list)
+    checkpoints: list[str] = field(default_factory=list)
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+
+
+def _set_up(opts: TrainOptions, config, env_id: str, out: Path, env) -> _Session:
+    """Check the spaces, make the run's folder, the exploration Generator, the agent and the buffer."""
+    from ecu.learning.agents import DQNAgent, ReplayBuffer
+
+    obs_shape, n_actions = check_spaces(env)
+    make_output_dir(out, "training run", opts.replace)
+    (out / "checkpoints").mkdir(exist_ok=True)
+    rng = np.random.default_rng(opts.seed)
+    agent = DQNAgent(obs_shape, n_actions, config, opts.seed)
+    buffer = ReplayBuffer(config.buffer_size, agent.obs_dim)
+    return _Session(opts, config, env_id, out, obs_shape, n_actions, rng, agent, buffer)
+
+
+class _Logs:
+    """``episodes.csv`` and ``learning.csv`` with the running sums behind their rows."""
+
+    def __init__(self, f_ep, f_ln, log_every: int) -> None:
+        self.ep_log = csv.DictWriter(f_ep, EPISODE_FIELDS)
+        self.ep_log.writeheader()
+        self.ln_log = csv.DictWriter(f_ln, LEARNING_FIELDS)
+        self.ln_log.writeheader()
+        self.log_every = log_every
+        self.episodes: list[dict] = []
+        self.ep_rewards: list[float] = []
+        self.ep_reward, self.ep_steps, self.ep_loss, self.ep_q, self.ep_learn = 0.0, 0, 0.0, 0.0, 0
+        self.win_loss: list[float] = []
+        self.win_q: list[float] = []
+
+    def learned(self, loss: float, q: float, n_learn: int, done_steps: int, eps: float) -> None:
+        """One learning step; a ``learning.csv`` row every ``log_every`` of them."""
+        self.ep_loss += loss
+        self.ep_q += q
+        self.ep_learn += 1
+        self.win_loss.append(loss)
+        self.win_q.append(q)
+        if len(self.win_loss) == self.log_every:
+            win_loss, win_q = self.win_loss, self.win_q
+            self.ln_log.writerow({"learn_step": n_learn, "env_step": done_steps,
+                                  "loss_mean": f"{np.mean(win_loss):.6g}", "loss_min": f"{min(win_loss):.6g}",
+                                  "loss_max": f"{max(win_loss):.6g}", "mean_q": f"{np.mean(win_q):.6g}",
+                                  "epsilon": f"{eps:.4f}"})
+            win_loss.clear()
+            win_q.clear()
+
+    def episode_end(self, done_steps: int, eps: float, info: Mapping[str, Any], terminated: bool,
+                    truncated: bool) -> None:
+        """The episode's row (kept and written to ``episodes.csv``); the sums start again."""
+        ep_learn = self.ep_learn
+        row = {"episode": len(self.episodes) + 1, "end_step": done_steps, "reward": self.ep_reward,
+               "steps": self.ep_steps, "loss_mean": self.ep_loss / ep_learn if ep_learn else math.nan,
+               "mean_q": self.ep_q / ep_learn if ep_learn else math.nan, "epsilon": eps,
+               "success": _flag(info, "success"), "collision": _flag(info, "collision"),
+               "terminated": int(terminated), "truncated": int(truncated)}
+        self.episodes.append(row)
+        self.ep_rewards.append(self.ep_reward)
+        self.ep_log.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        self.ep_reward, self.ep_steps, self.ep_loss, self.ep_q, self.ep_learn = 0.0, 0, 0.0, 0.0, 0
+
+
+def _step_loop(session: _Session, env) -> _Run:
+    """The environment steps: act, store, learn, log, checkpoint, report progress."""
+    import torch
+    from ecu.learning.agents import epsilon_at
+
+    opts, config, out, agent, buffer, rng = (session.opts, session.config, session.out, session.agent,
+                                             session.buffer, session.rng)
+    progress = _Progress(opts.progress, opts.steps)
+    run = _Run(np.zeros(opts.steps, np.float64))
+    with open(out / "episodes.csv", "w", newline="") as f_ep, open(out / "learning.csv", "w", newline="") as f_ln:
+        logs = _Logs(f_ep, f_ln, opts.log_every)
+        obs, _ = env.reset(seed=opts.seed)
+        env.action_space.seed(opts.seed)
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        for step in range(opts.steps):
+            eps = epsilon_at(config, step)
+            action = agent.act(obs, eps, rng)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            buffer.add(obs, action, reward, next_obs, terminated)
+            logs.ep_reward += float(reward)
+            logs.ep_steps += 1
+            done_steps = step + 1
+
+            if (done_steps >= config.warmup_steps and done_steps % config.train_every == 0
+                    and len(buffer) >= config.batch_size):
+                loss, q = agent.learn(buffer.sample(config.batch_size, rng))
+                run.losses[run.n_learn] = loss
+                run.n_learn += 1
+                logs.learned(loss, q, run.n_learn, done_steps, eps)
+
+            if terminated or truncated:
+                logs.episode_end(done_steps, eps, info, terminated, truncated)
+                obs, _ = env.reset()
+            else:
+                obs = next_obs
+
+            if done_steps % opts.checkpoint_every == 0 or done_steps == opts.steps:
+                path = out / "checkpoints" / f"step_{done_steps:08d}.pt"
+                torch.save({**agent.state_dict(), "step": done_steps, "seed": opts.seed, "env_id": session.env_id},
+                           path)
+                run.checkpoints.append(str(path.relative_to(out)))
+            progress(done_steps, len(logs.episodes), logs.ep_rewards, eps,
+                     done_steps / max(time.perf_counter() - wall0, 1e-9), final=done_steps == opts.steps)
+        run.cpu_s, run.wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
+    run.episodes = logs.episodes
+    return run
+
+
+def _export(session: _Session, run: _Run) -> TrainResult:
+    """Export the policy, write the model card (with the curves and the evaluation if asked for)."""
+    opts, out, env_id = session.opts, session.out, session.env_id
+    losses = run.losses[:run.n_learn]
     meta = {"task": opts.task, "env_id": env_id, "preset": opts.preset, "seed": opts.seed, "steps": opts.steps}
-    weights = agent.export(out / "policy.npz", meta)
-    card = _model_card(opts, config, env_id, obs_shape, n_actions, episodes, n_learn, cpu_s, wall_s,
-                       checkpoints, weights, buffer)
-    result = TrainResult(out, env_id, opts.steps, episodes, losses, cpu_s, wall_s, card)
+    weights = session.agent.export(out / "policy.npz", meta)
+    card = _model_card(opts, session.config, env_id, session.obs_shape, session.n_actions, run.episodes,
+                       run.n_learn, run.cpu_s, run.wall_s, run.checkpoints, weights, session.buffer)
+    result = TrainResult(out, env_id, opts.steps, run.episodes, losses, run.cpu_s, run.wall_s, card)
     if opts.plots:
-        plot_curves(episodes, out, title=f"{opts.task} {opts.preset} seed {opts.seed}")
+        plot_curves(run.episodes, out, title=f"{opts.task} {opts.preset} seed {opts.seed}")
         card["curves"] = dict(CURVES)
     if opts.eval_episodes:
         res = evaluate(EvalOptions(task=opts.task, weights=weights, episodes=opts.eval_episodes,

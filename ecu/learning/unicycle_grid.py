@@ -264,7 +264,7 @@ class UnicycleGridEnv(gym.Env):
     def _barrier_obstacles(self, start: tuple[int, int], move: tuple[int, int]) -> list:
         """Barriers of a move: the blocked ones of the target cell, the cell beyond it and the
         cells beside the start and the target (the cells the straight move can come near)."""
-        from ecu.controllers.clf_cbf_unicycle import EllipseObstacle
+        from ecu.controllers.ellipse_barrier import EllipseObstacle
 
         half = 0.5 * self.config.cell_size_m
         dc, dr = move
@@ -277,7 +277,7 @@ class UnicycleGridEnv(gym.Env):
                 for x, y in (self.centre(cell) for cell in cells if self.blocked(cell))]
 
     def _turn(self, heading: float) -> None:
-        from ecu.controllers.clf_cbf_unicycle import UnicycleCommand, unicycle_step
+        from ecu.controllers.unicycle_model import UnicycleCommand, unicycle_step
 
         c = self.config
         w_max = self._controller.params.yaw_rate_max_radps
@@ -293,7 +293,7 @@ class UnicycleGridEnv(gym.Env):
     def _follow(self, start_xy: np.ndarray, direction: np.ndarray, obstacles: list) -> tuple[str, float]:
         """Drive from ``start_xy`` one cell along ``direction``: ("arrived" | "blocked" |
         "collision", least barrier value)."""
-        from ecu.controllers.clf_cbf_unicycle import StraightPath, unicycle_step
+        from ecu.controllers.unicycle_model import StraightPath, unicycle_step
         from ecu.interfaces import EgoState
 
         c, ctl = self.config, self._controller

@@ -14,10 +14,10 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from ecu.controllers.clf_cbf_unicycle import (ClfCbfUnicycleController, ClfCbfUnicycleParams, CircularPath,
-                                              EllipseObstacle, StraightPath, ellipse_around_rectangle,
-                                              ellipse_barrier, fig_4_9_scenario, simulate_unicycle,
-                                              unicycle_step, UnicycleCommand)
+from ecu.controllers.clf_cbf_unicycle import (ClfCbfUnicycleController, ClfCbfUnicycleParams, fig_4_9_scenario,
+                                              simulate_unicycle)
+from ecu.controllers.ellipse_barrier import EllipseObstacle, ellipse_around_rectangle, ellipse_barrier
+from ecu.controllers.unicycle_model import CircularPath, StraightPath, UnicycleCommand, unicycle_step
 from ecu.interfaces import EgoState
 
 P0 = ClfCbfUnicycleParams()
