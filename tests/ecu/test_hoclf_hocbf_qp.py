@@ -19,7 +19,8 @@ import pytest
 
 from ecu.actuation import accel_to_torques
 from ecu.controllers import make_controller
-from ecu.controllers.hoclf_hocbf_qp import HoclfHocbfParams, HoclfHocbfQp, SingleTrackDesignModel, relative_degree
+from ecu.controllers.hoclf_design_model import SingleTrackDesignModel, relative_degree
+from ecu.controllers.hoclf_hocbf_qp import HoclfHocbfParams, HoclfHocbfQp
 from ecu.interfaces import EgoState, MotionCommand, Route, TrackedObject
 from plant import vehicle_model as vm
 from plant.vehicle_params import VehicleParams
