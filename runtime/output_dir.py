@@ -15,7 +15,7 @@ from runtime.errors import RigError
 # What marks a folder as an earlier output of each kind (any one of the names).
 MARKERS = {
     "run": ("config.json", "summary.json", "run.mcap"),
-    "report": ("index.html", "report.json"),
+    "report": ("report.html", "report.json"),
     "training run": ("model_card.json", "policy.npz", "episodes.csv"),
     "evaluation": ("eval_cbf.json", "eval_no_cbf.json"),
     "sweep": ("results.json", "results.csv"),

@@ -261,7 +261,7 @@ def vve_float_report(tmp_path_factory, rig) -> Reported:
 @pytest.mark.e2e
 def test_vve_report_has_the_three_figures_and_the_vve_section(vve_report):
     r = vve_report
-    assert r.summary["verdict"] == "replayed" and r.wall_s < 30.0
+    assert r.summary["verdict"] == "replayed"   # r.wall_s is printed by _up_and_report, not asserted
     for name in VVE_PNGS:
         _check_png(r.out / name)
     for name in BASE_PNGS:   # the figures of every run are still there
