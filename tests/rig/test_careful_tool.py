@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import subprocess
 from pathlib import Path
@@ -178,3 +179,33 @@ def test_real_time_progress_moves_when_piped(tmp_path, rig):
     assert p.returncode in (0, 1), p.stderr[-2000:]
     times = [float(t) for t in re.findall(r"^t=\s*([\d.]+) s", p.stderr, re.M)]
     assert len(times) >= 3 and times == sorted(times) and times[-1] > 10.0, p.stderr[-2000:]
+
+
+@pytest.mark.e2e
+def test_real_time_progress_redraws_often_on_a_terminal(tmp_path, rig):
+    """On a terminal the progress line is redrawn in place (\\r) several times a second, not only
+    when a sampled frame happened to be a multiple of ten (about 8 redraws in 13 s before)."""
+    import pty
+    master, slave = pty.openpty()
+    try:
+        p = subprocess.Popen([*rig.command(), "up", "--scenario", "fars145", "--realtime",
+                              "--out", str(tmp_path / "rt")], stdin=subprocess.DEVNULL,
+                             stdout=subprocess.DEVNULL, stderr=slave)
+        os.close(slave)
+        chunks = []
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:   # EIO: the child closed the terminal
+                break
+            if not data:
+                break
+            chunks.append(data)
+        p.wait(timeout=600)
+    finally:
+        os.close(master)
+    text = b"".join(chunks).decode(errors="replace")
+    redraws = re.findall(r"\rt=\s*([\d.]+) s", text)
+    print(f"\n[progress] {len(redraws)} redraws on a terminal in a 12.9 s real-time run")
+    assert p.returncode in (0, 1), text[-2000:]
+    assert len(redraws) >= 20 and float(redraws[-1]) > 12.0, text[-2000:]
