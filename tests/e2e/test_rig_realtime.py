@@ -31,7 +31,9 @@ def test_impairment_acts_in_real_time_too(runs_dir, rig):
     s = run.summary
     imp = s["impairment"]["ecu-plant"]
     assert 0.05 < imp["dropped"] / imp["submitted"] < 0.15
-    # 0.3 s of delay at 100 Hz keeps about 30 frames of each command in flight at the end
-    assert 40 <= imp["pending_at_end"] <= 80
+    # 0.3 s of delay at 100 Hz keeps about 30 frames of each command in flight at the end (fewer
+    # when the VM froze a process in those last 0.3 s: real time skips the frames it missed)
+    assert 20 <= imp["pending_at_end"] <= 80
+    assert imp["submitted"] - imp["dropped"] + imp["duplicated"] == imp["released"] + imp["pending_at_end"]
     for name, c in s["links"]["can"].items():
         assert c["received"] == c["sent"], (name, c)
