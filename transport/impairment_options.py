@@ -139,21 +139,18 @@ def parse_impairment_options(delay: Iterable[str] | None = (), jitter: Iterable[
         fields.setdefault(link, {}).update(kw)
         given.setdefault(link, []).append(f"{option} {text}")
 
-    for text in delay or ():
-        link, value = _split_option("--delay", text)
-        put("--delay", text, link, delay_s=_option_number("--delay", text, value))
-    for text in jitter or ():
-        link, value = _split_option("--jitter", text)
-        put("--jitter", text, link, **_jitter_fields(text, value))
-    for text in loss or ():
-        link, value = _split_option("--loss", text)
-        put("--loss", text, link, **_loss_fields(text, value))
-    for text in duplicate or ():
-        link, value = _split_option("--duplicate", text)
-        put("--duplicate", text, link, duplicate_prob=_option_number("--duplicate", text, value))
-    for text in reorder or ():
-        link, value = _split_option("--reorder", text)
-        put("--reorder", text, link, **_reorder_fields(text, value))
+    # option -> its values and how one value becomes ImpairmentSpec fields
+    options = (
+        ("--delay", delay, lambda t, v: {"delay_s": _option_number("--delay", t, v)}),
+        ("--jitter", jitter, _jitter_fields),
+        ("--loss", loss, _loss_fields),
+        ("--duplicate", duplicate, lambda t, v: {"duplicate_prob": _option_number("--duplicate", t, v)}),
+        ("--reorder", reorder, _reorder_fields),
+    )
+    for option, values, to_fields in options:
+        for text in values or ():
+            link, value = _split_option(option, text)
+            put(option, text, link, **to_fields(text, value))
     for text in preserve_order or ():
         link = str(text).strip()
         if link not in LINKS:
