@@ -8,6 +8,7 @@ cd "$(dirname "$0")"
 # Debian package -> what needs it
 SYSTEM_PACKAGES=(
   chromium   # headless screenshots of the report page (tests/rig/test_report.py)
+  gpsd       # the field's GNSS daemon reads the rig's NMEA (tests/gnss/test_gpsd_reads_the_rig_stream.py)
 )
 
 missing=()

@@ -23,6 +23,7 @@ turned into UTC with the leap seconds (18 s since 2017); the NMEA then carries U
 from __future__ import annotations
 
 import math
+from datetime import datetime, timezone
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -35,7 +36,7 @@ from transport.gnss_fix import FixQuality, GnssFix
 from virtual_env.actors import Polyline, crossing_point
 from virtual_env.frame_transform import FrameTransform, bearing_rad, geodetic_to_enu, transform_from_options, yaw_to_heading
 from virtual_env.gnss_pose import GnssPoseTracker
-from virtual_env.trace_segment import SECONDS_PER_DAY, load_trace
+from virtual_env.trace_segment import SECONDS_PER_DAY, describe_read_stats, load_trace
 
 START_SPEED_FRACTION = 0.8
 MIN_START_SPEED_MPS = 1.0
@@ -171,6 +172,11 @@ def place_actors(sc: Scenario, path_xy: np.ndarray) -> tuple[tuple[ActorSpec, ..
     return tuple(actors), moved
 
 
+def _today_utc() -> list[int]:
+    now = datetime.now(timezone.utc)
+    return [now.year, now.month, now.day]
+
+
 def _transform_dict(transform: FrameTransform) -> dict:
     return {"datum_lat_deg": transform.datum_lat_deg, "datum_lon_deg": transform.datum_lon_deg,
             "datum_h_m": transform.datum_h_m, "rotation_rad": transform.rotation_rad,
@@ -192,6 +198,7 @@ def prepare_closed_loop(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scen
         f"datum {datum[0]:.6f}, {datum[1]:.6f}")
     _, _, yaw_enu = transform.map_to_enu(sc.ego.start.x_m, sc.ego.start.y_m, sc.ego.start.yaw_rad)
     return sc, {"mode": "closed_loop", "utc_tod_at_start_s": CLOSED_LOOP_UTC_START_S,
+                "utc_date_at_start": _today_utc(),
                 "rate_hz": noise.rate_hz, "start_heading_rad": yaw_to_heading(yaw_enu),
                 "transform": _transform_dict(transform), "noise": asdict(noise),
                 "min_quality": opts.min_quality.upper(), "fix_lost_timeout_s": opts.fix_lost_timeout_s,
@@ -282,8 +289,7 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
     sc_vve = replace(sc_vve, actors=actors)
     t_first = fixes[0].t_s
     rate_hz = 1.0 / float(np.median(np.diff([f.t_s for f in seg])))
-    skipped = {k: v for k, v in asdict(stats).items() if k not in ("lines", "fixes") and v}
-    say(f"VVE: trace {opts.trace} ({stats.fixes} fixes{', skipped ' + str(skipped) if skipped else ''}); "
+    say(f"VVE: trace {opts.trace} (the reader saw {describe_read_stats(stats)}); "
         f"replaying {seg[-1].t_s - seg[0].t_s:.0f} s from {seg[0].t_s - t_first:.0f} s in, "
         f"{len(seg)} fixes at {rate_hz:.0f} Hz, {Polyline(route).length_m:.0f} m")
     vve = {
@@ -291,6 +297,8 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
         "trace": str(Path(opts.trace).resolve()),
         "segment_start_s": seg[0].t_s - t_first,
         "utc_tod_at_start_s": seg[0].t_s,
+        # the trace's own date where it has one (RMC, .pos, UBX), else the day of the run
+        "utc_date_at_start": list(seg[0].utc_date) if seg[0].utc_date else _today_utc(),
         "rate_hz": rate_hz,
         "start_heading_rad": heading0,
         "transform": _transform_dict(transform),

@@ -57,6 +57,8 @@ class GnssFix:
     RMC-only epoch); ``speed_mps`` and ``course_deg`` over ground; ``heading_deg`` the true
     heading of a dual-antenna receiver or heading sensor (course and heading clockwise from
     north, degrees); ``index`` the 0-based line (text) or byte offset (UBX) it came from.
+    ``utc_date``, ``num_sats``, ``hdop`` and ``geoid_sep_m`` are what the source said beside
+    the solution, or None where it said nothing.
     """
 
     t_s: float
@@ -69,3 +71,9 @@ class GnssFix:
     heading_deg: float | None = None
     index: int = 0
     time_base: TimeBase = TimeBase.UTC_TIME_OF_DAY
+    # What the receiver reported beside the solution, None where the source has no such field
+    # (passed through to the NMEA the rig sends, never invented):
+    utc_date: tuple[int, int, int] | None = None   # (year, month, day) of the epoch, UTC
+    num_sats: int | None = None                    # satellites used
+    hdop: float | None = None                      # horizontal dilution of precision
+    geoid_sep_m: float | None = None               # geoid separation (height = MSL altitude + this)

@@ -13,6 +13,7 @@ checked beyond the sentence itself.
 """
 from __future__ import annotations
 
+import datetime as _dt
 import logging
 from collections import Counter
 from dataclasses import dataclass
@@ -48,14 +49,29 @@ class GnssSender(LinkEnd):
     """Sends each epoch as one datagram to every destination (``dest -> UdpEndpoint``)."""
 
     def __init__(self, endpoints: dict[str, UdpEndpoint], sent: dict[str, int], record: Recorder,
-                 impairments: dict[str, LinkImpairment] | None = None, talker: str = "GN") -> None:
+                 impairments: dict[str, LinkImpairment] | None = None, talker: str = "GN",
+                 start_date: tuple[int, int, int] | None = None) -> None:
         self.endpoints, self._sent, self._record, self.talker = endpoints, sent, record, talker
+        # RMC needs a date (gpsd takes no time from GGA without one): the fix's own, else the
+        # run's start date, moved on a day each time the time of day wraps past midnight
+        self._start_date = None if start_date is None else _dt.date(*start_date)
+        self._days, self._last_tod = 0, None
         self.impairments = {dest: imp for dest, imp in (impairments or {}).items() if dest in endpoints}
         for dest in endpoints:
             sent.setdefault(message_name(dest), 0)
 
+    def date_of(self, fix: GnssFix) -> tuple[int, int, int] | None:
+        """The UTC date the epoch's RMC carries (see ``__init__``)."""
+        if self._last_tod is not None and fix.t_s < self._last_tod - 43_200.0:
+            self._days += 1
+        self._last_tod = fix.t_s
+        if fix.utc_date is not None or self._start_date is None:
+            return fix.utc_date
+        d = self._start_date + _dt.timedelta(days=self._days)
+        return d.year, d.month, d.day
+
     def send(self, fix: GnssFix, t_ns: int) -> None:
-        payload = nmea.epoch_datagram(fix, talker=self.talker)
+        payload = nmea.epoch_datagram(fix, talker=self.talker, date=self.date_of(fix))
         for dest in self.endpoints:
             self._submit(dest, (dest, payload, fix), t_ns)
         self.pump(t_ns)
@@ -136,7 +152,8 @@ def open_gnss_sender(cfg, sent: dict, record):
     imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
     return GnssSender({dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
                        for dest in ("ecu", "world")},
-                      sent, record, {link[5:]: imp for link, imp in imps.items()})
+                      sent, record, {link[5:]: imp for link, imp in imps.items()},
+                      start_date=tuple(cfg.options["vve"]["utc_date_at_start"]))
 
 
 def open_gnss_receiver(cfg, dest: str) -> "GnssLinkEnd":

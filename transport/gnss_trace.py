@@ -29,7 +29,7 @@ import datetime as _dt
 import math
 import re
 import struct
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable
 
@@ -38,6 +38,7 @@ from transport.gnss_fix import FixQuality, GnssFix, TimeBase
 from transport.nmea import fix_from_sentences
 
 SECONDS_PER_DAY = 86_400.0
+GPS_UTC_LEAP_S = 18.0          # GPST - UTC since 2017-01-01
 SECONDS_PER_WEEK = 604_800.0
 
 
@@ -61,6 +62,9 @@ class ReadStats:
     unsupported: int = 0       # well-formed, but a type not read (GSA, PSTI, UBX other than NAV-PVT)
     no_position: int = 0       # epochs/records without a usable position (quality none, invalid)
     skipped_bytes: int = 0     # UBX: bytes outside any frame or sentence
+    # .pos: which column made a line a bad_fields line (column name -> lines), so that a
+    # rejected file says what is wrong with it
+    bad_columns: dict = field(default_factory=dict)
 
 
 # --- NMEA -------------------------------------------------------------------------------------
@@ -185,24 +189,28 @@ def _pos_line_to_fix(line: str, number: int, state: _PosState, stats: ReadStats)
     tokens = line.split()
     # The time label names two data columns (date and time, or week and time of week).
     if (names is not None and len(tokens) != len(names) + 1) or len(tokens) < 7:
-        stats.bad_fields += 1
-        return None
+        return _bad_pos_line(stats, f"number of columns ({len(tokens)})")
+    column = "?"
     try:
+        for i, tok in enumerate(tokens[2:], start=2):
+            column = _pos_column_name(names, i)
+            if not math.isfinite(float(tok)):
+                raise ValueError("non-finite value")
         values = [float(tok) for tok in tokens[2:]]
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError("non-finite value")
-        q = int(tokens[5])
+        column = _pos_column_name(names, 5)
+        q = _whole_number(tokens[5])      # "1" or, from rtklib-py style writers, "1.0000000"
+        column = _pos_column_name(names, 6)
+        num_sats = _whole_number(tokens[6])
+        column = "time"
         t, tb = _pos_epoch_time(tokens, state)
     except ValueError:
-        stats.bad_fields += 1
-        return None
+        return _bad_pos_line(stats, column)
     quality = QUALITY_OF_RTKLIB_Q.get(q)
     if quality is None:
         if q == 0:  # RTKLIB writes Q=0 for epochs without a solution
             stats.no_position += 1
-        else:
-            stats.bad_fields += 1
-        return None
+            return None
+        return _bad_pos_line(stats, _pos_column_name(names, 5))
     if state.ecef:
         import pymap3d  # only ECEF solution files need it here
 
@@ -211,15 +219,51 @@ def _pos_line_to_fix(line: str, number: int, state: _PosState, stats: ReadStats)
     else:
         lat, lon, height = values[0], values[1], values[2]
     if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-        stats.bad_fields += 1
-        return None
+        return _bad_pos_line(stats, "position out of range")
     speed = course = None
     if names is not None and "vn(m/s)" in names and "ve(m/s)" in names:
         vn = values[names.index("vn(m/s)") - 1]
         ve = values[names.index("ve(m/s)") - 1]
         speed = math.hypot(vn, ve)
         course = math.degrees(math.atan2(ve, vn)) % 360.0
-    return GnssFix(t, lat, lon, height, quality, speed, course, None, number, tb)
+    utc_date = _pos_utc_date(tokens, tb)
+    return GnssFix(t, lat, lon, height, quality, speed, course, None, number, tb, utc_date=utc_date,
+                   num_sats=num_sats)
+
+
+def _bad_pos_line(stats: ReadStats, column: str) -> None:
+    """Count a rejected ``.pos`` line under ``bad_fields`` and the column that failed."""
+    stats.bad_fields += 1
+    stats.bad_columns[column] = stats.bad_columns.get(column, 0) + 1
+    return None
+
+
+def _pos_column_name(names: list[str] | None, token_index: int) -> str:
+    """The header's name of data token ``token_index`` (the time label covers tokens 0 and 1)."""
+    if names is not None and 1 <= token_index - 1 < len(names):
+        return names[token_index - 1]
+    return f"column {token_index + 1}"
+
+
+def _whole_number(token: str) -> int:
+    """An integer column written as ``3`` or ``3.000``; ValueError for ``3.5`` or junk."""
+    value = float(token)
+    if not value.is_integer():
+        raise ValueError(f"{token!r} is not a whole number")
+    return int(value)
+
+
+def _pos_utc_date(tokens: list[str], tb: TimeBase) -> tuple[int, int, int] | None:
+    """The UTC date of a date/time line (GPST less the leap seconds); None for week/TOW lines."""
+    m = _DATE_TIME.match(tokens[0])
+    if not m:
+        return None
+    hh, mm, ss = tokens[1].split(":")
+    stamp = _dt.datetime(*(int(g) for g in m.groups())) + _dt.timedelta(hours=int(hh), minutes=int(mm),
+                                                                        seconds=float(ss))
+    if tb is not TimeBase.UTC_TIME_OF_DAY:
+        stamp -= _dt.timedelta(seconds=GPS_UTC_LEAP_S)
+    return stamp.year, stamp.month, stamp.day
 
 
 def read_rtklib_pos(path: str | Path) -> tuple[list[GnssFix], ReadStats]:
@@ -238,7 +282,7 @@ def read_rtklib_pos(path: str | Path) -> tuple[list[GnssFix], ReadStats]:
         try:
             line = raw.decode("ascii").strip()
         except UnicodeDecodeError:
-            stats.bad_fields += 1
+            _bad_pos_line(stats, "not text (non-ASCII bytes)")
             continue
         if not line:
             stats.comments += 1
@@ -285,9 +329,10 @@ def _nav_pvt_fix(raw: bytes, index: int) -> GnssFix | None:
     else:
         quality = FixQuality.SINGLE
     heading = float(msg.headVeh) % 360.0 if msg.headVehValid else None
+    utc_date = (int(msg.year), int(msg.month), int(msg.day)) if getattr(msg, "validDate", 0) else None
     return GnssFix(msg.iTOW / 1000.0, float(msg.lat), float(msg.lon), msg.height / 1000.0, quality,
                    msg.gSpeed / 1000.0, float(msg.headMot) % 360.0, heading, index,
-                   TimeBase.GPST_TIME_OF_WEEK)
+                   TimeBase.GPST_TIME_OF_WEEK, utc_date=utc_date, num_sats=int(msg.numSV))
 
 
 def parse_ubx_bytes(data: bytes) -> tuple[list[GnssFix], ReadStats]:

@@ -331,24 +331,34 @@ def _check_fix(fix: GnssFix) -> None:
         raise ValueError(f"position out of range: {fix.lat_deg}, {fix.lon_deg}")
 
 
-def gga(fix: GnssFix, *, talker: str = "GN", num_sats: int = 12, hdop: float = 1.0,
-        geoid_sep_m: float = 0.0, age_s: float | None = None, station_id: str = "") -> str:
+def gga(fix: GnssFix, *, talker: str = "GN", num_sats: int | None = None, hdop: float | None = None,
+        geoid_sep_m: float | None = None, age_s: float | None = None, station_id: str = "") -> str:
     """GGA from ``fix``: altitude = ``fix.height_m - geoid_sep_m`` (GGA splits the ellipsoidal
-    height into MSL altitude and geoid separation; with the default 0 the altitude field carries
-    the ellipsoidal height). ``fix.t_s`` is written as the UTC time of day."""
+    height into MSL altitude and geoid separation). Satellites, HDOP and the geoid separation are
+    the arguments, else the fix's own; a field that neither has is left empty, never invented (a
+    fix without a geoid separation writes its ellipsoidal height as the altitude with separation
+    0, as receivers without a geoid model do). ``fix.t_s`` is written as the UTC time of day."""
     _check_fix(fix)
     lat, ns = _fmt_angle(fix.lat_deg, 2)
     lon, ew = _fmt_angle(fix.lon_deg, 3)
-    height = 0.0 if fix.height_m is None else fix.height_m
+    num_sats = fix.num_sats if num_sats is None else num_sats
+    hdop = fix.hdop if hdop is None else hdop
+    sep = (fix.geoid_sep_m if geoid_sep_m is None else geoid_sep_m) or 0.0
+    if fix.height_m is None:
+        altitude = sep_text = ""
+    else:
+        altitude, sep_text = f"{fix.height_m - sep:.3f}", f"{sep:.3f}"
     body = (f"{talker}GGA,{_fmt_time(fix.t_s)},{lat},{ns},{lon},{ew},{fix.quality.gga_indicator},"
-            f"{num_sats:02d},{hdop:.1f},{height - geoid_sep_m:.3f},M,{geoid_sep_m:.3f},M,"
+            f"{_opt(num_sats, '02d')},{_opt(hdop, '.1f')},{altitude},M,{sep_text},M,"
             f"{_opt(age_s, '.1f')},{station_id}")
     return make_sentence(body)
 
 
 def rmc(fix: GnssFix, *, talker: str = "GN", date: tuple[int, int, int] | None = None) -> str:
-    """RMC (NMEA 4.1 layout with mode and navigational status) from ``fix``."""
+    """RMC (NMEA 4.1 layout with mode and navigational status) from ``fix``; the date is ``date``,
+    else the fix's ``utc_date`` (gpsd takes no time from GGA until an RMC or ZDA gave a year)."""
     _check_fix(fix)
+    date = fix.utc_date if date is None else date
     lat, ns = _fmt_angle(fix.lat_deg, 2)
     lon, ew = _fmt_angle(fix.lon_deg, 3)
     status = "A" if fix.quality.gga_indicator > 0 else "V"
@@ -377,10 +387,11 @@ def hdt(fix: GnssFix, *, talker: str = "GN") -> str:
 
 
 def epoch_sentences(fix: GnssFix, *, talker: str = "GN", date: tuple[int, int, int] | None = None,
-                    geoid_sep_m: float = 0.0) -> list[str]:
-    """The epoch as sent on the link: GGA, RMC, then VTG when the fix has speed or course, HDT
-    when it has a heading."""
-    out = [gga(fix, talker=talker, geoid_sep_m=geoid_sep_m), rmc(fix, talker=talker, date=date)]
+                    geoid_sep_m: float | None = None) -> list[str]:
+    """The epoch as sent on the link: RMC, GGA, then VTG when the fix has speed or course, HDT
+    when it has a heading. RMC first, as u-blox receivers send it: its date lets gpsd time the
+    epoch's first report too."""
+    out = [rmc(fix, talker=talker, date=date), gga(fix, talker=talker, geoid_sep_m=geoid_sep_m)]
     if fix.speed_mps is not None or fix.course_deg is not None:
         out.append(vtg(fix, talker=talker))
     if fix.heading_deg is not None:
@@ -447,4 +458,7 @@ def fix_from_sentences(sentences: Sequence[Sentence], index: int,
         course = vtg.course_deg if course is None else course
     heading = hdt.heading_deg if hdt is not None else (ths.heading_deg if ths is not None else None)
     return GnssFix(t + day_offset_s, lat, lon, height, quality, speed, course, heading, index,
-                   TimeBase.UTC_TIME_OF_DAY)
+                   TimeBase.UTC_TIME_OF_DAY, utc_date=rmc.date if rmc is not None else None,
+                   num_sats=gga.num_sats if gga is not None else None,
+                   hdop=gga.hdop if gga is not None else None,
+                   geoid_sep_m=gga.geoid_sep_m if gga is not None and gga.altitude_msl_m is not None else None)

@@ -53,8 +53,10 @@ def fill_motion(fixes: list[GnssFix]) -> list[GnssFix]:
 
 def describe_read_stats(stats: ReadStats) -> str:
     """``ReadStats`` in words: "476 lines: 476 bad fields" (the counters that are not zero)."""
-    counts = {k: v for k, v in vars(stats).items() if k not in ("lines", "fixes") and v}
+    counts = {k: v for k, v in vars(stats).items() if k not in ("lines", "fixes", "bad_columns") and v}
     parts = [f"{v} {k.replace('_', ' ')}" for k, v in counts.items()]
+    if stats.bad_columns:
+        parts.append("bad fields by column: " + ", ".join(f"{c} {n}" for c, n in sorted(stats.bad_columns.items())))
     return f"{stats.lines} lines, {stats.fixes} fixes" + (": " + ", ".join(parts) if parts else "")
 
 

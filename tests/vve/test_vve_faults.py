@@ -70,7 +70,10 @@ def test_damaged_trace_lines_are_counted_and_skipped(tmp_path, rig):
     assert run.returncode == 0, run.stderr[-2000:]
     cfg = json.loads((run.out / "config.json").read_text())
     assert cfg["options"]["vve"]["trace_read"]["bad_fields"] == 3
-    assert "skipped" in run.stderr and "bad_fields" in run.stderr
+    # in words, with the column that failed (the truncated line and the junk miss columns; the
+    # garbage line has too few of them)
+    assert "3 bad fields" in run.stderr and "bad fields by column:" in run.stderr, run.stderr[-2000:]
+    assert sum(cfg["options"]["vve"]["trace_read"]["bad_columns"].values()) == 3
 
 
 @pytest.mark.parametrize("content, message", [
