@@ -78,7 +78,9 @@ class EcuProcess(RigProcess):
         self.watchdog = InputWatchdog(recover_frames=WATCHDOG_RECOVER_FRAMES)
         self.steer_held_rad = 0.0
         self.findings = {"safety_interventions": 0, "fallbacks": 0, "nonfinite_commands": 0,
-                         "first_intervention_t_s": None, "min_accel_mps2": 0.0}
+                         "first_intervention_t_s": None, "min_accel_mps2": 0.0,
+                         # the safe state (braking, steering held) is an intervention too
+                         "first_safe_state_t_s": None, "first_safe_state_reasons": None}
 
     def _on_datagram(self, header: udp_codec.Header, msg) -> None:
         if not isinstance(msg, udp_codec.ObjectList):
@@ -144,6 +146,9 @@ class EcuProcess(RigProcess):
         change = self.watchdog.update(stale)
         if change == "entered":
             self.steer_held_rad = self.last_steer_rad
+            if self.findings["first_safe_state_t_s"] is None:
+                self.findings["first_safe_state_t_s"] = t_s
+                self.findings["first_safe_state_reasons"] = sorted(k for k, v in stale.items() if v)
             log.warning("t=%.2f s: inputs stale %s: safe stop (braking, steering held)", t_s,
                         [k for k, v in stale.items() if v])
         if change is not None:

@@ -42,6 +42,8 @@ START_SPEED_FRACTION = 0.8
 MIN_START_SPEED_MPS = 1.0
 HEADING_TRACK_M = 2.0          # start heading: bearing to the first fix this far away
 QUALITY_NAMES = {q.name.lower(): q for q in FixQuality}
+# Set-up checks of a trace (issue 12): what no vehicle does, and how far a datum may be from it
+MAX_DATUM_DISTANCE_M = 10_000.0  # the ENU tangent plane is flat only near its datum
 
 
 DEFAULT_DATUM = (40.0, -83.0, 220.0)  # a test lot; closed loop only needs some place on Earth
@@ -78,6 +80,34 @@ class VveOptions:
         if self.fix_lost_timeout_s is not None and not (math.isfinite(self.fix_lost_timeout_s)
                                                          and self.fix_lost_timeout_s > 0):
             raise VveError(f"the fix-lost timeout must be > 0 s, got {self.fix_lost_timeout_s}")
+
+
+def check_quality(seg: list[GnssFix], min_quality: str, say=print) -> float:
+    """The share of the segment's fixes below ``--gnss-min-quality``: an error if it is all of
+    them (the ECU would brake the whole run), a warning if it is some."""
+    need = QUALITY_NAMES[min_quality.lower()]
+    below = sum(1 for f in seg if f.quality < need)
+    if below == len(seg):
+        best = max(f.quality for f in seg)
+        raise VveError(f"every fix of the selected trace segment is below --gnss-min-quality {need.name.lower()} "
+                       f"(the best is {best.name.lower()}): the ECU would hold its safe state the whole run; "
+                       f"give --gnss-min-quality {best.name.lower()} to accept such fixes")
+    if below:
+        say(f"VVE: warning: {below} of {len(seg)} fixes ({100.0 * below / len(seg):.0f} %) are below "
+            f"--gnss-min-quality {need.name.lower()}; the ECU brakes while the fix is lost")
+    return below / len(seg)
+
+
+def check_datum(seg: list[GnssFix], opts: VveOptions) -> None:
+    """A datum given for the run must lie near the trace (the ENU plane is tangent at the datum)."""
+    if opts.datum is None:
+        return
+    e, n, _ = geodetic_to_enu(seg[0].lat_deg, seg[0].lon_deg, 0.0, opts.datum[0], opts.datum[1], 0.0)
+    d = math.hypot(float(e), float(n))
+    if d > MAX_DATUM_DISTANCE_M:
+        raise VveError(f"the VVE datum ({opts.datum[0]:.6f}, {opts.datum[1]:.6f}; --vve-datum or the scenario's "
+                       f"[vve] datum) is {d / 1e3:.0f} km from the trace's first fix; it must lie within "
+                       f"{MAX_DATUM_DISTANCE_M / 1e3:.0f} km")
 
 
 def select_segment(fixes: list[GnssFix], trace_start_s: float | None, duration_s: float,
@@ -278,7 +308,18 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
     if opts.closed_loop:
         return prepare_closed_loop(sc, opts, say)
     fixes, stats = load_trace(opts.trace)
+    glitches = stats.glitch_examples
+    if stats.glitches:
+        g = glitches[0]
+        say(f"VVE: warning: dropped {stats.glitches} glitch fix(es) from the trace, the first at UTC "
+            f"{g['t_s'] % SECONDS_PER_DAY:.2f} s of the day ({g['why']})")
     seg = select_segment(fixes, opts.trace_start_s, sc.end.duration_s, sc.ego.start_speed_mps)
+    check_datum(seg, opts)
+    below_share = check_quality(seg, opts.min_quality, say)
+    trace_s = seg[-1].t_s - seg[0].t_s
+    if trace_s < sc.end.duration_s - 1.0:
+        say(f"VVE: warning: the trace holds {trace_s:.1f} s from the start, the scenario runs {sc.end.duration_s:.1f} s: "
+            "the run ends when the trace runs out")
     heading0 = start_heading_rad(seg)
     transform = make_transform(seg, heading0, sc, opts)
     path = virtual_path(seg, transform, heading0)
@@ -306,5 +347,8 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
         "fix_lost_timeout_s": opts.fix_lost_timeout_s,
         "actors_moved": moved,
         "trace_read": asdict(stats),
+        "trace_duration_s": trace_s,
+        "glitches": {"count": stats.glitches, "first": glitches},
+        "below_min_quality_share": round(below_share, 4),
     }
     return sc_vve, vve

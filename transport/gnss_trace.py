@@ -65,6 +65,9 @@ class ReadStats:
     # .pos: which column made a line a bad_fields line (column name -> lines), so that a
     # rejected file says what is wrong with it
     bad_columns: dict = field(default_factory=dict)
+    # set by the VVE set-up after reading: fixes dropped as glitches (impossible jumps, far away)
+    glitches: int = 0
+    glitch_examples: list = field(default_factory=list)
 
 
 # --- NMEA -------------------------------------------------------------------------------------

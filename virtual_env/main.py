@@ -38,6 +38,13 @@ class WorldProcess(RigProcess):
             self.gnss = open_gnss_receiver(cfg, "world")
             self.tracker = GnssPoseTracker.from_options(cfg.options["vve"])
             self.readers.append(self.gnss)
+        # VVE replay: when the recorded trace has run out (half a period past its last fix, when
+        # no next epoch is coming) the run ends there and says so, instead of going on with an
+        # ego carried forward from its last fix
+        vve = cfg.options.get("vve") or {}
+        self.trace_end_s = (vve["trace_duration_s"] + 0.5 / vve["rate_hz"]
+                            if vve.get("mode") == "replay" and "trace_duration_s" in vve else None)
+        self.trace_ended_t_s: float | None = None
         self.list_id = 0
         self.ego_stale = False
         self.ego_stale_episodes = 0
@@ -70,6 +77,12 @@ class WorldProcess(RigProcess):
                 self.world.set_ego(EgoPose(ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps))
         res = self.world.step(frame, t_s, frames_elapsed)
         t_ns = int(round(t_s * 1e9))
+        if self.trace_end_s is not None and t_s > self.trace_end_s and self.trace_ended_t_s is None:
+            self.trace_ended_t_s = t_s
+            log.warning("t=%.2f s: the GNSS trace ran out; the run ends", t_s)
+            self.record("/events", t_ns, {"source": self.name, "event": "gnss_trace_ended", "detail": {"t_s": t_s}})
+        if self.trace_ended_t_s is not None:
+            res.done = True
         stale = self.udp.freshness.stale(udp_codec.EgoState.NAME, EGO_STALE_PERIODS) if self.gnss is None \
             else self.gnss.stale(3)
         if stale != self.ego_stale:
@@ -103,7 +116,8 @@ class WorldProcess(RigProcess):
         links = {"udp": self.udp.stats()}
         if self.gnss is not None:
             links["gnss"] = self.gnss.stats()
-        return {"links": links, "ego_stale_episodes": self.ego_stale_episodes, **self.world.summary()}
+        return {"links": links, "ego_stale_episodes": self.ego_stale_episodes, **self.world.summary(),
+                "gnss_trace_ended_t_s": self.trace_ended_t_s}
 
     def close(self) -> None:
         self.udp.endpoint.shutdown()

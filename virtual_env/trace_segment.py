@@ -17,6 +17,9 @@ from virtual_env.frame_transform import geodetic_to_enu
 
 GPS_UTC_LEAP_S = 18.0          # GPST - UTC since 2017-01-01
 SECONDS_PER_DAY = 86_400.0
+MAX_VEHICLE_SPEED_MPS = 70.0   # 252 km/h: a faster jump between two fixes is a glitch
+GLITCH_SLACK_M = 5.0           # position noise allowed on top of that speed
+MAX_TRACE_SPREAD_M = 50_000.0  # a fix this far from the trace's median position is a glitch (0 N 0 E)
 
 
 def utc_fixes(fixes: list[GnssFix]) -> list[GnssFix]:
@@ -53,7 +56,8 @@ def fill_motion(fixes: list[GnssFix]) -> list[GnssFix]:
 
 def describe_read_stats(stats: ReadStats) -> str:
     """``ReadStats`` in words: "476 lines: 476 bad fields" (the counters that are not zero)."""
-    counts = {k: v for k, v in vars(stats).items() if k not in ("lines", "fixes", "bad_columns") and v}
+    counts = {k: v for k, v in vars(stats).items()
+              if k not in ("lines", "fixes", "bad_columns", "glitches", "glitch_examples") and v}
     parts = [f"{v} {k.replace('_', ' ')}" for k, v in counts.items()]
     if stats.bad_columns:
         parts.append("bad fields by column: " + ", ".join(f"{c} {n}" for c, n in sorted(stats.bad_columns.items())))
@@ -61,6 +65,9 @@ def describe_read_stats(stats: ReadStats) -> str:
 
 
 def load_trace(path: Path) -> tuple[list[GnssFix], ReadStats]:
+    """The usable fixes of a trace: read, times made UTC, glitches dropped (counted in the stats'
+    ``glitches``, the first few in ``glitch_examples``), then motion filled in (from good
+    neighbours only); ``VveError`` when fewer than 2 are left."""
     path = Path(path)
     if not path.is_file():
         raise VveError(f"GNSS trace {path}: no such file")
@@ -71,7 +78,12 @@ def load_trace(path: Path) -> tuple[list[GnssFix], ReadStats]:
     if len(fixes) < 2:
         raise VveError(f"GNSS trace {path}: {len(fixes)} usable fixes (need 2 or more); "
                        f"the reader saw {describe_read_stats(stats)}")
-    return fill_motion(utc_fixes(fixes)), stats
+    fixes, glitches = drop_glitches(utc_fixes(fixes))
+    stats.glitches, stats.glitch_examples = len(glitches), glitches[:5]
+    if len(fixes) < 2:
+        raise VveError(f"GNSS trace {path}: fewer than 2 fixes are left after dropping {len(glitches)} glitches "
+                       f"(the first: {glitches[0]['why']})")
+    return fill_motion(fixes), stats
 
 
 def segment_fixes(vve: dict) -> list[GnssFix]:
@@ -81,3 +93,30 @@ def segment_fixes(vve: dict) -> list[GnssFix]:
     start = vve["segment_start_s"]
     first = next(i for i, f in enumerate(fixes) if f.t_s - t0 >= start - 1e-6)
     return fixes[first:]
+
+
+def drop_glitches(fixes: list[GnssFix]) -> tuple[list[GnssFix], list[dict]]:
+    """The fixes without glitches, and the glitches: a fix more than ``MAX_TRACE_SPREAD_M`` from
+    the trace's median position, or one reached from the last good fix faster than
+    ``MAX_VEHICLE_SPEED_MPS`` (plus ``GLITCH_SLACK_M``)."""
+    lat = np.array([f.lat_deg for f in fixes])
+    lon = np.array([f.lon_deg for f in fixes])
+    e, n, _ = geodetic_to_enu(lat, lon, np.zeros_like(lat), float(np.median(lat)), float(np.median(lon)), 0.0)
+    spread = np.hypot(e, n)
+    kept: list[GnssFix] = []
+    glitches: list[dict] = []
+    last = None
+    for i, f in enumerate(fixes):
+        if spread[i] > MAX_TRACE_SPREAD_M:
+            glitches.append({"t_s": f.t_s, "index": f.index, "why": f"{spread[i] / 1e3:.0f} km from the trace"})
+            continue
+        if last is not None:
+            dt = max(f.t_s - fixes[last].t_s, 1e-3)
+            jump = math.hypot(e[i] - e[last], n[i] - n[last])
+            if jump > MAX_VEHICLE_SPEED_MPS * dt + GLITCH_SLACK_M:
+                glitches.append({"t_s": f.t_s, "index": f.index,
+                                 "why": f"a {jump:.0f} m jump in {dt:.2f} s ({jump / dt:.0f} m/s)"})
+                continue
+        kept.append(f)
+        last = i
+    return kept, glitches

@@ -38,18 +38,29 @@ def actor_name(world: dict, actor_id) -> str:
 def vve_summary(vve: dict, reports: dict, world: dict) -> dict:
     """VVE: the trace, the transform, what the receivers saw, and when the ECU first reacted."""
     ecu = reports.get("ecu", {})
-    first = (ecu.get("findings") or {}).get("first_intervention_t_s")
+    findings = ecu.get("findings") or {}
+    first = findings.get("first_intervention_t_s")
+    safe_t = findings.get("first_safe_state_t_s")
     contact = world.get("collision_t_s")
-    if first is None:
-        finding = "the ECU never intervened"
-    else:
-        finding = f"the ECU first intervened (braking) at t={first:.2f} s"
+    acted = []
+    if first is not None:
+        acted.append(f"the ECU first intervened (braking) at t={first:.2f} s")
+    if safe_t is not None:
+        frames = ((ecu.get("watchdog") or {}).get("safe_state_frames") or 0)
+        why = ", ".join(findings.get("first_safe_state_reasons") or []) or "?"
+        acted.append(f"the ECU {'also ' if acted else ''}held its safe state (braking, steering held) from "
+                     f"t={safe_t:.2f} s for {frames * 0.01:.2f} s in all (first because: {why})")
+    finding = "; ".join(acted) if acted else "the ECU never intervened"
+    first = first if first is not None else safe_t
     if contact is not None:
         finding += (f"; on the recorded path the car meets {actor_name(world, world.get('collision_with'))} "
                     f"at t={contact:.2f} s"
                     + (f", {contact - first:.2f} s after that first intervention" if first is not None else ""))
     elif world.get("min_distance_m") is not None:
         finding += f"; the recorded path passes the VRUs at {world['min_distance_m']:.2f} m at the least"
+    if world.get("gnss_trace_ended_t_s") is not None:
+        finding += (f"; the GNSS trace ran out at t={world['gnss_trace_ended_t_s']:.2f} s, before the scenario's "
+                    "end, so the run ended there")
     gnss = reports.get("gnss", {})
     return {"mode": vve["mode"], "trace": vve["trace"], "segment_start_s": round(vve["segment_start_s"], 3),
             "fixes_sent": gnss.get("fixes_sent"), "quality_sent": gnss.get("quality_sent"),

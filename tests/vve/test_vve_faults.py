@@ -56,6 +56,9 @@ def test_a_lost_rtk_fix_puts_the_ecu_into_its_safe_state_after_the_timeout_and_b
     assert 5.0 <= back < 5.1 and recovered > back
     assert ev["safe_state_entered"]["detail"]["rtk_fix"] is True
     assert s["watchdogs"]["ecu"]["reasons"] == {"rtk_fix": 1}
+    # the replay's verdict says what the ECU did: the safe state is an intervention too
+    assert s["verdict"] == "replayed" and "held its safe state" in s["reason"] and "rtk_fix" in s["reason"], s["reason"]
+    assert "never intervened" not in s["reason"]
 
 
 def test_damaged_trace_lines_are_counted_and_skipped(tmp_path, rig):
