@@ -46,7 +46,7 @@ def vve_from_args(args: argparse.Namespace):
     if not args.vve:
         if args.vru_trace:
             raise ValueError("--vru-trace needs --vve")
-        for opt in ("trace", "trace_start", "vve_datum", "vve_rotation_deg", "vve_offset", "lever_arm"):
+        for opt in ("trace", "trace_start", "vve_datum", "vve_rotation_deg", "vve_offset", "lever_arm", "gnss_mirror"):
             if getattr(args, opt) is not None:
                 raise ValueError(f"--{opt.replace('_', '-')} needs --vve")
         if args.closed_loop:
@@ -58,7 +58,7 @@ def vve_from_args(args: argparse.Namespace):
         raise ValueError("--vve needs --trace FILE (a recorded GNSS trace: NMEA log, RTKLIB .pos or UBX) "
                          "or --closed-loop")
     return VveOptions(closed_loop=args.closed_loop, gnss_rate_hz=args.gnss_rate, gnss_latency_s=args.gnss_latency,
-                      gnss_noise_m=args.gnss_noise,
+                      gnss_noise_m=args.gnss_noise, mirror=_host_port(args.gnss_mirror, "--gnss-mirror"),
         trace=args.trace, trace_start_s=args.trace_start,
         datum=_floats(args.vve_datum, 3, "--vve-datum") if args.vve_datum else None,
         rotation_rad=None if args.vve_rotation_deg is None else math.radians(args.vve_rotation_deg),
@@ -66,6 +66,16 @@ def vve_from_args(args: argparse.Namespace):
         lever_arm_m=_floats(args.lever_arm, 3, "--lever-arm") if args.lever_arm else None,
         min_quality=args.gnss_min_quality, fix_lost_timeout_s=args.fix_lost_timeout,
         vru_traces=tuple(_vru_trace(t) for t in args.vru_trace))
+
+
+def _host_port(text: str | None, option: str) -> tuple[str, int] | None:
+    """``HOST:PORT`` (an optional ``udp://`` in front); ``ValueError`` naming ``option``."""
+    if text is None:
+        return None
+    host, sep, port = text.removeprefix("udp://").rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"{option} takes HOST:PORT (e.g. 127.0.0.1:29470), got {text!r}")
+    return host, int(port)
 
 
 def _vru_trace(text: str) -> tuple[Path, tuple[float, float] | None]:
@@ -279,6 +289,9 @@ def _add_vve_options(u: argparse.ArgumentParser) -> None:
                    help="no trace: the plant plays the car and an RTK receiver model streams its motion as NMEA")
     v.add_argument("--gnss-rate", type=float, default=10.0, metavar="HZ", help="closed loop: epochs per second")
     v.add_argument("--gnss-latency", type=float, default=0.05, metavar="S", help="closed loop: receiver latency")
+    v.add_argument("--gnss-mirror", default=None, metavar="HOST:PORT",
+                   help="also send the run's GNSS stream (NMEA over UDP) here, e.g. to gpsd udp://HOST:PORT "
+                        "or a logger (loopback only)")
     v.add_argument("--gnss-noise", type=float, default=0.015, metavar="M",
                    help="closed loop: white position noise per horizontal axis (plus a 1 cm slow bias)")
     v.add_argument("--trace-start", type=float, default=None, metavar="S",

@@ -18,6 +18,7 @@ import socket
 import subprocess
 import sys
 import time
+import traceback
 import uuid
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -537,9 +538,17 @@ class Supervisor:
                 self.cp.close()
             signal.signal(signal.SIGINT, prev)
             signal.signal(signal.SIGTERM, prev_term)
-        summary = build_summary(self, time.monotonic() - t_wall)
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        print(format_summary(summary))
+        try:
+            summary = build_summary(self, time.monotonic() - t_wall)
+            text = format_summary(summary)
+        except Exception:  # noqa: BLE001 - a run's end must still leave a verdict and its files
+            log.exception("building the summary failed")
+            summary = {"scenario": self.scenario.name, "run_dir": str(self.run_dir), "verdict": "error",
+                       "reason": f"the summary could not be built: {traceback.format_exc(limit=1).strip()}",
+                       "rig_error": self.error, "reports": self.reports}
+            text = f"{self.scenario.name}: VERDICT: ERROR: {summary['reason']}"
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        print(text)
         return {"pass": EXIT_PASS, "replayed": EXIT_PASS, "fail": EXIT_FAIL}.get(summary["verdict"], EXIT_ERROR)
 
 

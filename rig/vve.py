@@ -33,6 +33,7 @@ from plant.rtk_receiver import RtkNoiseModel
 from runtime.errors import VveError
 from runtime.scenario import ActorSpec, Scenario, Trigger
 from transport.gnss_fix import FixQuality, GnssFix
+from transport.udp_link import is_loopback
 from virtual_env.actors import Polyline, crossing_point
 from virtual_env.frame_transform import FrameTransform, bearing_rad, geodetic_to_enu, transform_from_options, yaw_to_heading
 from virtual_env.gnss_pose import GnssPoseTracker
@@ -68,6 +69,7 @@ class VveOptions:
     gnss_rate_hz: float = 10.0
     gnss_latency_s: float = 0.05
     gnss_noise_m: float = 0.015              # white position noise per horizontal axis
+    mirror: tuple[str, int] | None = None    # also send the GNSS stream here (gpsd, a logger); loopback
 
     def __post_init__(self) -> None:
         if self.closed_loop == (self.trace is not None):
@@ -77,6 +79,9 @@ class VveOptions:
                            f"got {self.min_quality!r}")
         if (self.rotation_rad is None) != (self.offset_m is None):
             raise VveError("an explicit VVE transform needs both rotation and offset")
+        if self.mirror is not None and not is_loopback(self.mirror[0]):
+            raise VveError(f"--gnss-mirror {self.mirror[0]}:{self.mirror[1]}: only a loopback address "
+                           "(127.0.0.0/8, ::1) is allowed; rig traffic does not leave this machine")
         if self.fix_lost_timeout_s is not None and not (math.isfinite(self.fix_lost_timeout_s)
                                                          and self.fix_lost_timeout_s > 0):
             raise VveError(f"the fix-lost timeout must be > 0 s, got {self.fix_lost_timeout_s}")
@@ -299,6 +304,9 @@ def prepare_vve(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, di
     """The scenario as the VVE run plays it, and ``options["vve"]`` for the run's config."""
     opts = with_scenario_defaults(opts, sc)
     sc, vve = _prepare_ego(sc, opts, say)
+    if opts.mirror is not None:
+        vve["mirror"] = list(opts.mirror)
+        say(f"VVE: the GNSS stream is mirrored to udp://{opts.mirror[0]}:{opts.mirror[1]}")
     if opts.vru_traces:
         sc, vve["vru_traces"] = add_vru_traces(sc, opts, transform_from_options(vve), say)
     return sc, vve

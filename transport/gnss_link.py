@@ -38,6 +38,11 @@ def message_name(dest: str) -> str:
 GNSS_MESSAGES = {dest: message_name(dest) for dest in ("ecu", "world")}
 
 
+def is_gnss_message(name: str) -> bool:
+    """A GNSS stream's counted name, to a rig process or not (``GnssToMirror``: --gnss-mirror)."""
+    return name.startswith("GnssTo")
+
+
 def fix_record(fix: GnssFix) -> dict:
     """The decoded form of an epoch for the recorder (the payload text is recorded beside it)."""
     return {"t_s": fix.t_s, "lat_deg": fix.lat_deg, "lon_deg": fix.lon_deg, "height_m": fix.height_m,
@@ -150,8 +155,12 @@ def open_gnss_sender(cfg, sent: dict, record):
     """The run's GNSS stream out (the replayer's, or the closed-loop plant's): one socket per
     destination (``gnss_<dest>`` to ``<dest>_gnss``), with the ``gnss-<dest>`` impairments."""
     imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
-    return GnssSender({dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
-                       for dest in ("ecu", "world")},
+    endpoints = {dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
+                 for dest in ("ecu", "world")}
+    mirror = cfg.options["vve"].get("mirror")
+    if mirror:  # --gnss-mirror: gpsd or a logger listens to the run (counted as GnssToMirror)
+        endpoints["mirror"] = UdpEndpoint(("127.0.0.1", 0), (mirror[0], int(mirror[1])))
+    return GnssSender(endpoints,
                       sent, record, {link[5:]: imp for link, imp in imps.items()},
                       start_date=tuple(cfg.options["vve"]["utc_date_at_start"]))
 

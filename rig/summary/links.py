@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from transport import udp_codec
 from transport.can_codec import VehicleCanCodec
-from transport.gnss_link import GNSS_MESSAGES
+from transport.gnss_link import is_gnss_message
 from transport.message_table import message_consumers
 from transport.can_bus_timing import DEFAULT_BITRATE_BPS, can_frame_bit_bounds
 
@@ -22,11 +22,10 @@ def link_table(reports: dict) -> dict:
             for msg, n in link.get("dropped", {}).items():
                 bad[msg] = bad.get(msg, 0) + n
     udp_names = {t.NAME for t in udp_codec.DATAGRAM_TYPES.values()}
-    gnss_names = set(GNSS_MESSAGES.values())
     table: dict[str, dict] = {"can": {}, "udp": {}}
     for msg in sorted(set(sent) | set(received)):
         s, r = sent.get(msg, 0), received.get(msg, 0)
-        kind = "udp" if msg in udp_names else "gnss" if msg in gnss_names else "can"
+        kind = "udp" if msg in udp_names else "gnss" if is_gnss_message(msg) else "can"
         table.setdefault(kind, {})[msg] = {"sent": s, "received": r, "dropped": s - r,
                                            "invalid": bad.get(msg, 0)}
     return table
@@ -50,7 +49,10 @@ def can_bus_load(can_links: dict, sim_s: float, bitrate_bps: int | None = None) 
     bitrate = bitrate_bps or DEFAULT_BITRATE_BPS
     db = VehicleCanCodec().database
     lo = hi = 0
+    known = {m.name for m in db.messages}
     for name, c in can_links.items():
+        if name not in known:   # not a frame of the DBC: nothing to count on the bus
+            continue
         b_lo, b_hi = can_frame_bit_bounds(db.get_message_by_name(name).length)
         lo += c["sent"] * b_lo
         hi += c["sent"] * b_hi

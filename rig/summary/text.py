@@ -97,7 +97,7 @@ def _link_rows(s: dict) -> list[str]:
             if c["sent"] == 0 and c["received"] == 0:
                 continue  # a message nobody in this run sends (VVE replay: the plant's state frames)
             if "receiver" in c:  # nobody in the rig listens (VVE replay: the real car's actuators)
-                lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{'-':>10}{'-':>9}  (for the real car)")
+                lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{'-':>10}{'-':>9}  (for outside the rig)")
             else:
                 lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{c['received']:>10}{c['dropped']:>9}")
     for link, st in (s.get("impairment") or {}).items():

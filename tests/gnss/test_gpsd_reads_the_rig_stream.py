@@ -107,3 +107,50 @@ def test_a_trace_without_dates_gets_the_run_start_date():
     undated = [f.__class__(**{**f.__dict__, "utc_date": None}) for f in fixes[500:520]]
     tpvs = _gpsd_reports(undated, start_date=(2026, 12, 17))
     assert len(tpvs) >= 18 and all(t["time"].startswith("2026-12-17T") for t in tpvs)
+
+
+@pytest.mark.e2e
+def test_gpsd_listens_to_a_replay_through_the_gnss_mirror(tmp_path, rig):
+    """`rig up --vve --trace ... --gnss-mirror 127.0.0.1:PORT`: gpsd reads the run's own stream."""
+    trace = DATA / "rtklib-py_demo5_b34f_f.pos"
+    udp_port, tcp_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    gpsd = subprocess.Popen([GPSD, "-N", "-n", "-b", "-S", str(tcp_port), f"udp://127.0.0.1:{udp_port}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30.0
+        while True:
+            try:
+                conn = socket.create_connection(("127.0.0.1", tcp_port), timeout=1.0)
+                break
+            except OSError:
+                assert gpsd.poll() is None and time.monotonic() < deadline, gpsd.stderr.read()
+                time.sleep(0.05)
+        conn.settimeout(0.05)
+        conn.sendall(b'?WATCH={"enable":true,"json":true}\n')
+        buf = bytearray()
+        p = subprocess.Popen([*rig.command(), "up", "--scenario", "fars145", "--vve", "--trace", str(trace),
+                              "--trace-start", "2571", "--gnss-mirror", f"127.0.0.1:{udp_port}",
+                              "--out", str(tmp_path / "run"), "--quiet"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+        while p.poll() is None:
+            _read_json(conn, buf, 0.2)
+        _read_json(conn, buf, 1.0)
+        out, err = p.communicate(timeout=60)
+        conn.close()
+    finally:
+        gpsd.terminate()
+        gpsd.wait(timeout=10)
+    assert p.returncode == 0, err[-2000:]
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    mirrored = s["links"]["gnss"]["GnssToMirror"]["sent"]
+    tpvs = [r for r in (json.loads(line) for line in buf.decode().splitlines() if line.strip())
+            if r.get("class") == "TPV" and r.get("mode", 0) >= 2]
+    print(f"\n[gpsd] mirror of a fars145 replay: {mirrored} epochs sent, {len(tpvs)} TPVs")
+    assert mirrored >= 5 and len(tpvs) >= mirrored - 1
+    assert all("time" in t and "speed" in t and "track" in t for t in tpvs)
+    fixes, _ = load_trace(trace)
+    speed_at = {round(f.t_s, 3): f.speed_mps for f in fixes}
+    for t in tpvs:
+        h, m, sec = t["time"][11:-1].split(":")
+        want = speed_at.get(round(int(h) * 3600 + int(m) * 60 + float(sec), 3))
+        assert want is not None and abs(t["speed"] - want) <= 0.01, (t, want)
