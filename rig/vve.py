@@ -174,6 +174,25 @@ def virtual_path(seg: list[GnssFix], transform: FrameTransform, heading0_rad: fl
     return np.array(rows)
 
 
+def _onto_replayed_path(route: Polyline, replayed: Polyline, s_spawn: float, cp, what: str):
+    """The rigid move that puts ``cp`` (a conflict point on the scenario's route) on the replayed
+    path at the same distance travelled, at the same crossing angle: (move(p), its record)."""
+    s_conf = route.project(*cp) - s_spawn
+    if not 0.0 <= s_conf <= replayed.length_m:
+        raise VveError(f"{what}'s conflict point is {s_conf:.0f} m along the route but the "
+                       f"replayed path is {replayed.length_m:.0f} m long: choose another --trace-start")
+    _, _, yaw_route = route.at(route.project(*cp))
+    nx, ny, yaw_path = replayed.at(s_conf)
+    rot = yaw_path - yaw_route
+    c, s = math.cos(rot), math.sin(rot)
+
+    def move(p):
+        dx, dy = p[0] - cp[0], p[1] - cp[1]
+        return (nx + c * dx - s * dy, ny + s * dx + c * dy)
+    return move, {"conflict_point_m": [round(nx, 3), round(ny, 3)], "distance_travelled_m": round(s_conf, 3),
+                  "rotation_rad": round(rot, 6)}
+
+
 def place_actors(sc: Scenario, path_xy: np.ndarray) -> tuple[tuple[ActorSpec, ...], list[dict]]:
     """Move each actor whose path crosses the scenario's route so that its conflict point lies on
     the replayed path at the same distance travelled from the start, at the same crossing angle."""
@@ -186,25 +205,31 @@ def place_actors(sc: Scenario, path_xy: np.ndarray) -> tuple[tuple[ActorSpec, ..
         if cp is None:
             actors.append(a)
             continue
-        s_conf = route.project(*cp) - s_spawn
-        if not 0.0 <= s_conf <= replayed.length_m:
-            raise VveError(f"actor {a.actor_id}'s conflict point is {s_conf:.0f} m along the route but the "
-                           f"replayed path is {replayed.length_m:.0f} m long: choose another --trace-start")
-        _, _, yaw_route = route.at(route.project(*cp))
-        nx, ny, yaw_path = replayed.at(s_conf)
-        rot = yaw_path - yaw_route
-        c, s = math.cos(rot), math.sin(rot)
-
-        def move(p, cp=cp, c=c, s=s, nx=nx, ny=ny):
-            dx, dy = p[0] - cp[0], p[1] - cp[1]
-            return (nx + c * dx - s * dy, ny + s * dx + c * dy)
+        move, rec = _onto_replayed_path(route, replayed, s_spawn, cp, f"actor {a.actor_id}")
         trig = a.trigger
         if trig.point_m is not None:
             trig = replace(trig, point_m=move(trig.point_m))
         actors.append(replace(a, path_m=tuple(move(p) for p in a.path_m), trigger=trig))
-        moved.append({"actor_id": a.actor_id, "conflict_point_m": [round(nx, 3), round(ny, 3)],
-                      "distance_travelled_m": round(s_conf, 3), "rotation_rad": round(rot, 6)})
+        moved.append({"actor_id": a.actor_id, **rec})
     return tuple(actors), moved
+
+
+def place_crosswalks(sc: Scenario, path_xy: np.ndarray) -> tuple[tuple, list[dict]]:
+    """Each crosswalk that crosses the scenario's route, moved onto the replayed path as the
+    actors are (so the crosswalk findings are about a crossing the car really reaches)."""
+    route = Polyline(sc.ego.route_m)
+    replayed = Polyline(tuple(map(tuple, path_xy)))
+    s_spawn = route.project(sc.ego.start.x_m, sc.ego.start.y_m)
+    out, moved = [], []
+    for i, cw in enumerate(sc.map.crosswalks):
+        cp = crossing_point(Polyline((cw.start_m, cw.end_m)), route)
+        if cp is None:
+            out.append(cw)
+            continue
+        move, rec = _onto_replayed_path(route, replayed, s_spawn, cp, f"crosswalk {i}")
+        out.append(replace(cw, start_m=move(cw.start_m), end_m=move(cw.end_m)))
+        moved.append({"crosswalk": i, **rec})
+    return tuple(out), moved
 
 
 def _today_utc() -> list[int]:
@@ -335,7 +360,8 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
     route = tuple((float(x), float(y)) for x, y in path[:, 1:3])
     sc_vve = replace(sc, ego=replace(sc.ego, route_m=route, start_speed_mps=float(seg[0].speed_mps or 0.0)))
     actors, moved = place_actors(sc, path[:, 1:3])  # against the scenario's own route
-    sc_vve = replace(sc_vve, actors=actors)
+    crosswalks, cw_moved = place_crosswalks(sc, path[:, 1:3])
+    sc_vve = replace(sc_vve, actors=actors, map=replace(sc.map, crosswalks=crosswalks))
     t_first = fixes[0].t_s
     rate_hz = 1.0 / float(np.median(np.diff([f.t_s for f in seg])))
     say(f"VVE: trace {opts.trace} (the reader saw {describe_read_stats(stats)}); "
@@ -354,6 +380,8 @@ def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, d
         "min_quality": opts.min_quality.upper(),
         "fix_lost_timeout_s": opts.fix_lost_timeout_s,
         "actors_moved": moved,
+        # the rest of the map (lanes, intersections, stop signs) stays where the scenario put it
+        "map_moved": {"crosswalks": cw_moved, "not_moved": ["lanes", "intersections", "stop_signs"]},
         "trace_read": asdict(stats),
         "trace_duration_s": trace_s,
         "glitches": {"count": stats.glitches, "first": glitches},

@@ -15,7 +15,9 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # Which recorded values the plots (and the Foxglove layout) show: label -> (topic, field path) sources,
 # the first one the recording has wins. The Foxglove layout uses the first source of each.
-SPEED = (("actual (plant)", (("/telemetry/plant", "speed_mps"), ("/can/VehicleDynamics", "signals.LongitudinalSpeed"))),
+SPEED = (("actual (plant, or in a VVE replay the car's GNSS)",
+          (("/telemetry/plant", "speed_mps"), ("/can/VehicleDynamics", "signals.LongitudinalSpeed"),
+           ("/world/gnss_fix", "speed_mps"))),
          ("target (ECU decision layer)", (("/telemetry/ecu", "decision_target_speed_mps"),)))
 STEERING = (("nominal (path tracker)", (("/telemetry/ecu", "steer_nominal_rad"),)),
             ("command (after the safety filter)", (("/telemetry/ecu", "steer_cmd_rad"),

@@ -35,6 +35,10 @@ def _vve(vve: dict | None) -> list[str]:
                  f"{vve['fixes_sent']} fixes sent ({q})"]
     else:
         lines = [f" VVE {vve['mode']}"]
+    mm = vve.get("map_moved")
+    if mm:
+        lines.append(f" VVE map: {len(mm['crosswalks'])} crosswalk(s) moved onto the replayed path with the actors; "
+                     f"{', '.join(mm['not_moved'])} not moved")
     ecu = vve.get("ecu") or {}
     if ecu.get("rtk_fix_lost_episodes"):
         lines.append(f" RTK fix lost {ecu['rtk_fix_lost_episodes']} times (ECU safe state after the timeout)")

@@ -65,6 +65,7 @@ def vve_summary(vve: dict, reports: dict, world: dict) -> dict:
     return {"mode": vve["mode"], "trace": vve["trace"], "segment_start_s": round(vve["segment_start_s"], 3),
             "fixes_sent": gnss.get("fixes_sent"), "quality_sent": gnss.get("quality_sent"),
             "ecu": ecu.get("vve"), "transform": vve["transform"], "actors_moved": vve["actors_moved"],
+            "map_moved": vve.get("map_moved"),
             "first_intervention_t_s": first, "contact_t_s": contact, "finding": finding}
 
 

@@ -342,3 +342,13 @@ def test_lower_fix_quality_and_the_safe_state_are_in_the_vve_report(vve_float_re
     for _, event in recorded:
         assert event in r.page
     _check_png(r.out / "vve_reaction.png")
+
+
+@pytest.mark.e2e
+def test_the_replay_speed_plot_shows_the_replayed_cars_speed(vve_report):
+    """A replay has no plant: its speed plot draws the car's GNSS speed, not only the target line."""
+    view = load_run(vve_report.run.out)
+    sources = {s.source for s in view.speed}
+    assert "/world/gnss_fix.speed_mps" in sources, sources
+    gnss = next(s for s in view.speed if s.source == "/world/gnss_fix.speed_mps")
+    assert len(gnss.t_s) >= 5 and 5.0 < float(np.median(gnss.v)) < 15.0   # the drive at about 9.6 m/s

@@ -101,3 +101,17 @@ def test_a_trace_that_ends_before_the_scenario_ends_the_run_and_says_so(tmp_path
     s = run.summary
     assert "the GNSS trace ran out at t=" in s["reason"], s["reason"]
     assert 7.0 < s["sim_time_s"] < 8.0 and not s["lateral"].get("diverged"), s["sim_time_s"]
+
+
+@pytest.mark.e2e
+def test_the_crosswalk_moves_onto_the_replayed_path_with_its_pedestrians(tmp_path, rig):
+    run = rig.up(tmp_path / "run", "--scenario", "crosswalk", "--vve", "--trace", str(CAR_DRIVE),
+                 "--trace-start", str(START_S), "--quiet")
+    assert run.returncode == 0, run.stderr[-2000:]
+    s = run.summary
+    assert len(s["vve"]["map_moved"]["crosswalks"]) == 1
+    assert "1 crosswalk(s) moved onto the replayed path" in run.stdout
+    # the recorded car (it cannot react) drives over the moved crossing while it is occupied: the
+    # finding is about a crossing on its path, not one it never reaches
+    cw = s["crosswalks"][0]
+    assert cw["occupied_s"] > 5.0 and cw["entered_while_occupied"], cw
