@@ -4,6 +4,7 @@ took no time from the rig's NMEA and gave speed and track only on its first repo
 RMC had an empty date ("can't use GGA time until after ZDA or RMC has supplied a year")."""
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import socket
@@ -40,8 +41,9 @@ def _read_json(conn: socket.socket, buf: bytearray, seconds: float) -> None:
         buf += data
 
 
-def _gpsd_reports(fixes, start_date=None) -> list[dict]:
-    """Send ``fixes`` through the rig's GNSS sender to a real gpsd listening on UDP; its TPVs."""
+@contextlib.contextmanager
+def _watched_gpsd():
+    """A real gpsd listening for NMEA on a UDP port: yields (udp_port, connection watching it)."""
     udp_port, tcp_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
     gpsd = subprocess.Popen([GPSD, "-N", "-n", "-b", "-S", str(tcp_port), f"udp://127.0.0.1:{udp_port}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -56,22 +58,33 @@ def _gpsd_reports(fixes, start_date=None) -> list[dict]:
                 time.sleep(0.05)
         conn.settimeout(0.05)
         conn.sendall(b'?WATCH={"enable":true,"json":true}\n')
-        buf = bytearray()
+        try:
+            yield udp_port, conn
+        finally:
+            conn.close()
+    finally:
+        gpsd.terminate()
+        gpsd.wait(timeout=10)
+
+
+def _fix_reports(buf: bytearray) -> list[dict]:
+    reports = [json.loads(line) for line in buf.decode().splitlines() if line.strip()]
+    return [r for r in reports if r.get("class") == "TPV" and r.get("mode", 0) >= 2]
+
+
+def _gpsd_reports(fixes, start_date=None) -> list[dict]:
+    """Send ``fixes`` through the rig's GNSS sender to a real gpsd listening on UDP; its TPVs."""
+    buf = bytearray()
+    with _watched_gpsd() as (udp_port, conn):
         _read_json(conn, buf, 0.3)
-        sent: dict[str, int] = {}
-        sender = GnssSender({"gpsd": UdpEndpoint(("127.0.0.1", 0), ("127.0.0.1", udp_port))}, sent,
+        sender = GnssSender({"gpsd": UdpEndpoint(("127.0.0.1", 0), ("127.0.0.1", udp_port))}, {},
                             lambda *_: None, start_date=start_date)
         for i, fix in enumerate(fixes):
             sender.send(fix, i * 100_000_000)
             _read_json(conn, buf, 0.03)   # gpsd reads one datagram at a time; pace like a receiver
         _read_json(conn, buf, 1.0)
-        conn.close()
         sender.shutdown()
-    finally:
-        gpsd.terminate()
-        gpsd.wait(timeout=10)
-    reports = [json.loads(line) for line in buf.decode().splitlines() if line.strip()]
-    return [r for r in reports if r.get("class") == "TPV" and r.get("mode", 0) >= 2]
+    return _fix_reports(buf)
 
 
 @pytest.mark.parametrize("trace, first, n", [
@@ -113,21 +126,8 @@ def test_a_trace_without_dates_gets_the_run_start_date():
 def test_gpsd_listens_to_a_replay_through_the_gnss_mirror(tmp_path, rig):
     """`rig up --vve --trace ... --gnss-mirror 127.0.0.1:PORT`: gpsd reads the run's own stream."""
     trace = DATA / "rtklib-py_demo5_b34f_f.pos"
-    udp_port, tcp_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
-    gpsd = subprocess.Popen([GPSD, "-N", "-n", "-b", "-S", str(tcp_port), f"udp://127.0.0.1:{udp_port}"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 30.0
-        while True:
-            try:
-                conn = socket.create_connection(("127.0.0.1", tcp_port), timeout=1.0)
-                break
-            except OSError:
-                assert gpsd.poll() is None and time.monotonic() < deadline, gpsd.stderr.read()
-                time.sleep(0.05)
-        conn.settimeout(0.05)
-        conn.sendall(b'?WATCH={"enable":true,"json":true}\n')
-        buf = bytearray()
+    buf = bytearray()
+    with _watched_gpsd() as (udp_port, conn):
         p = subprocess.Popen([*rig.command(), "up", "--scenario", "fars145", "--vve", "--trace", str(trace),
                               "--trace-start", "2571", "--gnss-mirror", f"127.0.0.1:{udp_port}",
                               "--out", str(tmp_path / "run"), "--quiet"],
@@ -135,16 +135,11 @@ def test_gpsd_listens_to_a_replay_through_the_gnss_mirror(tmp_path, rig):
         while p.poll() is None:
             _read_json(conn, buf, 0.2)
         _read_json(conn, buf, 1.0)
-        out, err = p.communicate(timeout=60)
-        conn.close()
-    finally:
-        gpsd.terminate()
-        gpsd.wait(timeout=10)
+        _out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err[-2000:]
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     mirrored = s["links"]["gnss"]["GnssToMirror"]["sent"]
-    tpvs = [r for r in (json.loads(line) for line in buf.decode().splitlines() if line.strip())
-            if r.get("class") == "TPV" and r.get("mode", 0) >= 2]
+    tpvs = _fix_reports(buf)
     print(f"\n[gpsd] mirror of a fars145 replay: {mirrored} epochs sent, {len(tpvs)} TPVs")
     assert mirrored >= 5 and len(tpvs) >= mirrored - 1
     assert all("time" in t and "speed" in t and "track" in t for t in tpvs)
