@@ -248,7 +248,7 @@ def test_moment_labels_are_off_the_shaded_intervention_band_and_the_title(unit_a
         assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:]), name
         checked.append(name)
     assert checked == ["unit/speed.png", "unit/acceleration.png", "unit/distance.png", "unit/time_to_zone.png",
-                       "vve/acceleration.png", "vve/distance.png", "vve/vve_reaction.png"]
+                       "vve/speed.png", "vve/acceleration.png", "vve/distance.png", "vve/vve_reaction.png"]
 
 
 def test_the_conflict_zone_has_the_same_colour_in_the_legend_as_on_the_map(tmp_path, monkeypatch):
