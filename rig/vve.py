@@ -32,12 +32,12 @@ import numpy as np
 from plant.rtk_receiver import RtkNoiseModel
 from runtime.errors import VveError
 from runtime.scenario import ActorSpec, Scenario, Trigger
-from transport.gnss_fix import FixQuality, GnssFix
+from transport.gnss_fix import SECONDS_PER_DAY, FixQuality, GnssFix
 from transport.udp_link import is_loopback
 from virtual_env.actors import Polyline, crossing_point
 from virtual_env.frame_transform import FrameTransform, bearing_rad, geodetic_to_enu, transform_from_options, yaw_to_heading
 from virtual_env.gnss_pose import GnssPoseTracker
-from virtual_env.trace_segment import SECONDS_PER_DAY, describe_read_stats, load_trace
+from virtual_env.trace_segment import describe_read_stats, load_trace
 
 START_SPEED_FRACTION = 0.8
 MIN_START_SPEED_MPS = 1.0

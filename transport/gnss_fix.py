@@ -8,6 +8,9 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+SECONDS_PER_DAY = 86_400.0
+GPS_UTC_LEAP_S = 18.0          # GPST - UTC since 2017-01-01
+
 
 class FixQuality(enum.IntEnum):
     """Solution quality, ordered from worst to best."""

@@ -34,11 +34,9 @@ from pathlib import Path
 from typing import Iterable
 
 from transport import nmea
-from transport.gnss_fix import FixQuality, GnssFix, TimeBase
+from transport.gnss_fix import GPS_UTC_LEAP_S, SECONDS_PER_DAY, FixQuality, GnssFix, TimeBase
 from transport.nmea import fix_from_sentences
 
-SECONDS_PER_DAY = 86_400.0
-GPS_UTC_LEAP_S = 18.0          # GPST - UTC since 2017-01-01
 SECONDS_PER_WEEK = 604_800.0
 
 

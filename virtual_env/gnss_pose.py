@@ -18,11 +18,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from transport.gnss_fix import FixQuality, GnssFix
+from transport.gnss_fix import SECONDS_PER_DAY, FixQuality, GnssFix
 from runtime.angles import wrap_angle
 from virtual_env.frame_transform import FrameTransform, select_heading, transform_from_options
 
-SECONDS_PER_DAY = 86_400.0
 MAX_EXTRAPOLATION_S = 2.0  # beyond this a fix is too old to carry forward: the pose is held
 
 

@@ -12,11 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from runtime.errors import VveError
-from transport.gnss_trace import GnssFix, ReadStats, TimeBase, read_trace
+from transport.gnss_fix import GPS_UTC_LEAP_S, SECONDS_PER_DAY, GnssFix, TimeBase
+from transport.gnss_trace import ReadStats, read_trace
 from virtual_env.frame_transform import geodetic_to_enu
 
-GPS_UTC_LEAP_S = 18.0          # GPST - UTC since 2017-01-01
-SECONDS_PER_DAY = 86_400.0
 MAX_VEHICLE_SPEED_MPS = 70.0   # 252 km/h: a faster jump between two fixes is a glitch
 GLITCH_SLACK_M = 5.0           # position noise allowed on top of that speed
 MAX_TRACE_SPREAD_M = 50_000.0  # a fix this far from the trace's median position is a glitch (0 N 0 E)

@@ -34,7 +34,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
     sim_s = sup.frames_run * sup.dt_s
     problems, recovery = rig_problems(sup, reports, recorder)
     vve = getattr(sup, "vve", None)
-    vve_part = vve_summary(vve, reports, world) if vve else None
+    vve_part = vve_summary(vve, reports, world, sup.dt_s) if vve else None
     verdict, reason = verdict_and_reason(sup.scenario, world, problems, vve_part,
                                          replay=bool(vve and vve["mode"] == "replay"))
     checks = link_checks(reports, links)

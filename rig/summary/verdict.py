@@ -35,7 +35,7 @@ def actor_name(world: dict, actor_id) -> str:
     return f"VRU {actor_id} ({m['kind']})" if m and m.get("kind") else f"actor {actor_id}"
 
 
-def vve_summary(vve: dict, reports: dict, world: dict) -> dict:
+def vve_summary(vve: dict, reports: dict, world: dict, frame_s: float) -> dict:
     """VVE: the trace, the transform, what the receivers saw, and when the ECU first reacted."""
     ecu = reports.get("ecu", {})
     findings = ecu.get("findings") or {}
@@ -49,7 +49,7 @@ def vve_summary(vve: dict, reports: dict, world: dict) -> dict:
         frames = ((ecu.get("watchdog") or {}).get("safe_state_frames") or 0)
         why = ", ".join(findings.get("first_safe_state_reasons") or []) or "?"
         acted.append(f"the ECU {'also ' if acted else ''}held its safe state (braking, steering held) from "
-                     f"t={safe_t:.2f} s for {frames * 0.01:.2f} s in all (first because: {why})")
+                     f"t={safe_t:.2f} s for {frames * frame_s:.2f} s in all (first because: {why})")
     finding = "; ".join(acted) if acted else "the ECU never intervened"
     first = first if first is not None else safe_t
     if contact is not None:
