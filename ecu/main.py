@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+import time
 
 from ecu.actuation import accel_to_torques
 from ecu.controllers import make_controller
@@ -25,7 +26,7 @@ from runtime.process_loop import RigProcess, process_main
 from runtime.watchdog import InputWatchdog
 from runtime.run_config import RunConfig
 from transport import udp_codec
-from transport.gnss_link import open_gnss_receiver
+from transport.gnss_link import fix_key, open_gnss_receiver
 from transport.gnss_fix import FixQuality
 from transport.links import CanLinkEnd, UdpLinkEnd, build_impairments
 from transport.udp_link import UdpEndpoint
@@ -39,6 +40,7 @@ DECISION_PERIOD_FRAMES = 20   # the high level runs at 5 Hz, the low level at 10
 STATE_STALE_PERIODS = 5       # vehicle state older than 5 cycles (50 ms): safe stop
 OBJECTS_STALE_PERIODS = 3     # object list older than 3 cycles (150 ms): safe stop
 WATCHDOG_RECOVER_FRAMES = 10  # inputs fresh for 0.1 s before the safe state is left
+MAX_FIX_USES_KEPT = 200_000   # VVE live: per-fix use times for the latency figure (5.5 h at 10 Hz)
 
 
 class EcuProcess(RigProcess):
@@ -217,10 +219,14 @@ class _VveEgoSource:
         self.lost_since_s: float | None = None
         self.fix_lost_episodes = 0
         self.quality_seen: dict[str, int] = {}
+        # live: when each fix was first used (CLOCK_MONOTONIC), for the arrival-to-use latency
+        self.use_ns: dict[str, int] | None = {} if vve["mode"] == "live" else None
 
     def ego(self, t_s: float) -> EgoState | None:
         for got in self.link.new_fixes:
-            self.tracker.add_fix(got.fix)
+            self.tracker.add_fix(got.fix, got.arrival_t_s)
+            if self.use_ns is not None and len(self.use_ns) < MAX_FIX_USES_KEPT:
+                self.use_ns.setdefault(fix_key(got.fix), time.monotonic_ns())
             q = got.fix.quality.name
             self.quality_seen[q] = self.quality_seen.get(q, 0) + 1
         self.link.new_fixes.clear()
@@ -252,7 +258,8 @@ class _VveEgoSource:
 
     def summary(self) -> dict:
         return {"fix_quality_seen": self.quality_seen, "rtk_fix_lost_episodes": self.fix_lost_episodes,
-                "heading_sources": self.tracker.heading_sources}
+                "heading_sources": self.tracker.heading_sources,
+                **({"fix_use_monotonic_ns": self.use_ns} if self.use_ns is not None else {})}
 
 
 def main(argv: list[str] | None = None) -> int:

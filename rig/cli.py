@@ -46,20 +46,27 @@ def vve_from_args(args: argparse.Namespace):
     if not args.vve:
         if args.vru_trace:
             raise ValueError("--vru-trace needs --vve")
-        for opt in ("trace", "trace_start", "vve_datum", "vve_rotation_deg", "vve_offset", "lever_arm", "gnss_mirror"):
+        for opt in ("trace", "trace_start", "vve_datum", "vve_rotation_deg", "vve_offset", "lever_arm", "gnss_mirror",
+                    "gnss"):
             if getattr(args, opt) is not None:
                 raise ValueError(f"--{opt.replace('_', '-')} needs --vve")
         if args.closed_loop:
             raise ValueError("--closed-loop needs --vve")
+        if args.gnss_allow_network:
+            raise ValueError("--gnss-allow-network needs --vve --gnss SOURCE")
         return None
     import math
     from rig.vve import VveOptions
-    if args.trace is None and not args.closed_loop:
-        raise ValueError("--vve needs --trace FILE (a recorded GNSS trace: NMEA log, RTKLIB .pos or UBX) "
+    if args.trace is None and not args.closed_loop and args.gnss is None:
+        raise ValueError("--vve needs --trace FILE (a recorded GNSS trace: NMEA log, RTKLIB .pos or UBX), "
+                         "--gnss SOURCE (a live receiver: udp://ADDR:PORT, gpsd://HOST:PORT, serial:///dev/...) "
                          "or --closed-loop")
+    if args.gnss_allow_network and args.gnss is None:
+        raise ValueError("--gnss-allow-network needs --gnss SOURCE")
     return VveOptions(closed_loop=args.closed_loop, gnss_rate_hz=args.gnss_rate, gnss_latency_s=args.gnss_latency,
                       gnss_noise_m=args.gnss_noise, mirror=_host_port(args.gnss_mirror, "--gnss-mirror"),
         trace=args.trace, trace_start_s=args.trace_start,
+        live=args.gnss, allow_network=args.gnss_allow_network, live_wait_s=args.gnss_wait,
         datum=_floats(args.vve_datum, 3, "--vve-datum") if args.vve_datum else None,
         rotation_rad=None if args.vve_rotation_deg is None else math.radians(args.vve_rotation_deg),
         offset_m=_floats(args.vve_offset, 2, "--vve-offset") if args.vve_offset else None,
@@ -282,9 +289,17 @@ def _add_up_parser(sub) -> None:
 
 
 def _add_vve_options(u: argparse.ArgumentParser) -> None:
-    v = u.add_argument_group("VVE mode (a recorded GNSS trace plays the real car)")
-    v.add_argument("--vve", action="store_true", help="replay --trace as the real vehicle instead of the plant")
+    v = u.add_argument_group("VVE mode (a real car, live or recorded, in the virtual world)")
+    v.add_argument("--vve", action="store_true",
+                   help="the car is a live receiver (--gnss) or a recorded trace (--trace) instead of the plant")
     v.add_argument("--trace", type=Path, default=None, help="NMEA log, RTKLIB .pos or u-blox UBX file")
+    v.add_argument("--gnss", default=None, metavar="SOURCE",
+                   help="a live receiver: udp://ADDR:PORT[?from=HOST[:PORT]], gpsd://HOST:PORT or "
+                        "serial:///dev/DEVICE[?baud=N] (real time only)")
+    v.add_argument("--gnss-allow-network", action="store_true",
+                   help="let --gnss listen on (or connect to) an address that is not loopback")
+    v.add_argument("--gnss-wait", type=float, default=30.0, metavar="S",
+                   help="--gnss: how long the set-up waits for the first good fix and heading (default 30)")
     v.add_argument("--closed-loop", action="store_true",
                    help="no trace: the plant plays the car and an RTK receiver model streams its motion as NMEA")
     v.add_argument("--gnss-rate", type=float, default=10.0, metavar="HZ", help="closed loop: epochs per second")
@@ -311,6 +326,29 @@ def _add_vve_options(u: argparse.ArgumentParser) -> None:
                    help="below this the RTK fix counts as lost (default: the scenario's [vve], else rtk_fixed)")
     v.add_argument("--fix-lost-timeout", type=float, default=None, metavar="S",
                    help="a lost fix puts the ECU in its safe state after S seconds (default: [vve], else 1)")
+
+
+def _cmd_gnss_play(args: argparse.Namespace) -> int:
+    from rig.gnss_play import play
+    try:
+        play(args.trace, _host_port(args.to, "--to"), args.start, args.duration, args.speed,
+             say=lambda text: print(text, file=sys.stderr, flush=True))
+    except (RigError, OSError, ValueError) as exc:
+        print(f"rig: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+def _add_gnss_play_parser(sub) -> None:
+    g = sub.add_parser("gnss-play", help="play a recorded GNSS trace as a live receiver streams it (NMEA over UDP)")
+    g.add_argument("trace", type=Path, metavar="TRACE", help="NMEA log (sent as recorded), RTKLIB .pos or UBX")
+    g.add_argument("--to", required=True, metavar="HOST:PORT", help="where to send (loopback), e.g. 127.0.0.1:10110")
+    g.add_argument("--start", type=float, default=0.0, metavar="S", help="start S seconds after the first epoch")
+    g.add_argument("--duration", type=float, default=None, metavar="S", help="play this long (default: to the end)")
+    g.add_argument("--speed", type=float, default=1.0, metavar="X", help="play X times faster than recorded")
+    g.set_defaults(func=_cmd_gnss_play)
 
 
 def _add_run_set_parsers(sub) -> None:
@@ -354,6 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_up_parser(sub)
     _add_run_set_parsers(sub)
     _add_learning_parsers(sub)
+    _add_gnss_play_parser(sub)
     return ap
 
 

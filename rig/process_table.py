@@ -26,6 +26,10 @@ PROCESSES: tuple[ProcessSpec, ...] = (
 GNSS_REPLAYER = ProcessSpec("gnss", "gnss_replayer.main", "the real car's RTK receiver (a recorded trace)",
                             lockstep=True)
 VVE_REPLAY_PROCESSES: tuple[ProcessSpec, ...] = (PROCESSES[0], GNSS_REPLAYER, *PROCESSES[2:])
+# VVE live: a real receiver plays the car; the bridge forwards its fixes to the ECU and the world.
+GNSS_BRIDGE = ProcessSpec("gnss", "gnss_bridge.main", "the real car's RTK receiver (live: UDP, gpsd or serial)",
+                          lockstep=True)
+VVE_LIVE_PROCESSES: tuple[ProcessSpec, ...] = (PROCESSES[0], GNSS_BRIDGE, *PROCESSES[2:])
 # The rig's own loopback CAN bus, started first where the kernel has no SocketCAN.
 CAN_BUS_MODULE = "transport.socketcand_server"
 
@@ -34,5 +38,5 @@ LOCKSTEP_PROCESSES = tuple(p.name for p in PROCESSES if p.lockstep)
 
 def processes_for(vve_mode: str | None) -> tuple[ProcessSpec, ...]:
     """The process table of a run: HIL (and VVE closed loop, where the plant plays the car and
-    emits its GNSS fixes itself) or VVE replay."""
-    return VVE_REPLAY_PROCESSES if vve_mode == "replay" else PROCESSES
+    emits its GNSS fixes itself), VVE replay or VVE live."""
+    return {"replay": VVE_REPLAY_PROCESSES, "live": VVE_LIVE_PROCESSES}.get(vve_mode, PROCESSES)

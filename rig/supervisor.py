@@ -117,6 +117,10 @@ class Supervisor:
         if opts.out is not None:
             check_output_dir(opts.out, "run", opts.replace)
         self.vve: dict | None = None
+        if opts.vve is not None and opts.vve.live is not None and not opts.realtime:
+            # a receiver on a car does not wait for lockstep's simulated clock
+            self._say("VVE live: running in real time (lockstep cannot pace a live receiver)")
+            self.opts = opts = dataclasses.replace(opts, realtime=True)
         if opts.vve is not None:
             self.scenario, self.vve = prepare_vve(self.scenario, opts.vve, say=self._say)
         self.run_dir = new_run_dir(self.scenario.name, opts.out, opts.replace)
@@ -127,6 +131,7 @@ class Supervisor:
         self.reports: dict[str, dict] = {}
         self.health: dict[str, dict] = {}
         self.world_status: dict = {}
+        self.gnss_status: dict = {}   # VVE live: the bridge's (the source ending ends the run)
         self.error: str | None = None
         self.frames_run = 0
         self.wall_s = 0.0
@@ -297,6 +302,8 @@ class Supervisor:
                 raise RigOperationError(f"process {src} reported an error: {msg.get('error', '?')}")
             if src == "world" and "status" in msg:
                 self.world_status = msg["status"]
+            if src == "gnss" and "status" in msg:
+                self.gnss_status = msg["status"]
 
     def _wait_healthy(self, names: list[str]) -> None:
         deadline = time.monotonic() + HEALTH_TIMEOUT_S
@@ -427,7 +434,7 @@ class Supervisor:
             if time.monotonic() - last_print > 0.2:
                 self._progress(t_s)
                 last_print = time.monotonic()
-            if self.world_status.get("done"):
+            if self.world_status.get("done") or self.gnss_status.get("source_ended_t_s") is not None:
                 break
             time.sleep(0.01)
 

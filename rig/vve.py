@@ -1,4 +1,6 @@
-"""VVE mode set-up: a recorded GNSS trace plays the real vehicle (``rig up --vve --trace FILE``).
+"""VVE mode set-up: a recorded GNSS trace plays the real vehicle (``rig up --vve --trace FILE``),
+or a live receiver does (``--gnss SOURCE``: :func:`prepare_live`, the wait in ``rig/vve_live.py``),
+or the plant does, seen through an RTK receiver model (``--closed-loop``).
 
 The supervisor calls :func:`prepare_vve` before it starts the processes. It reads the trace (any
 format ``transport.gnss_trace.read_trace`` takes; damaged lines are counted and skipped), picks the
@@ -33,7 +35,9 @@ from plant.rtk_receiver import RtkNoiseModel
 from runtime.errors import VveError
 from runtime.scenario import ActorSpec, Scenario, Trigger
 from transport.gnss_fix import SECONDS_PER_DAY, FixQuality, GnssFix
+from transport.gnss_link import fix_record
 from transport.udp_link import is_loopback
+from runtime.angles import wrap_angle
 from virtual_env.actors import Polyline, crossing_point
 from virtual_env.frame_transform import FrameTransform, bearing_rad, geodetic_to_enu, transform_from_options, yaw_to_heading
 from virtual_env.gnss_pose import GnssPoseTracker
@@ -70,10 +74,16 @@ class VveOptions:
     gnss_latency_s: float = 0.05
     gnss_noise_m: float = 0.015              # white position noise per horizontal axis
     mirror: tuple[str, int] | None = None    # also send the GNSS stream here (gpsd, a logger); loopback
+    live: str | None = None                  # --gnss SOURCE: a live receiver plays the car
+    allow_network: bool = False              # --gnss-allow-network: a live source off loopback
+    live_wait_s: float = 30.0                # how long the set-up waits for the first good fix and heading
 
     def __post_init__(self) -> None:
-        if self.closed_loop == (self.trace is not None):
-            raise VveError("VVE needs either --trace FILE (replay) or --closed-loop, not both and not neither")
+        if sum((self.closed_loop, self.trace is not None, self.live is not None)) != 1:
+            raise VveError("VVE needs one of --trace FILE (replay), --gnss SOURCE (a live receiver) or "
+                           "--closed-loop")
+        if self.live is not None and self.trace_start_s is not None:
+            raise VveError("--trace-start is for a replay (--trace); a live source starts now")
         if self.min_quality is not None and (self.min_quality not in QUALITY_NAMES or self.min_quality == "none"):
             raise VveError(f"--gnss-min-quality must be one of {sorted(set(QUALITY_NAMES) - {'none'})}, "
                            f"got {self.min_quality!r}")
@@ -337,9 +347,60 @@ def prepare_vve(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, di
     return sc, vve
 
 
+def prepare_live(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, dict]:
+    """Live: the frames are aligned on the receiver's first good fix and heading (``rig/vve_live.py``),
+    or given (``--vve-rotation-deg``/``--vve-offset`` or the scenario's ``[vve]``); the scenario stays
+    where it is, and the real car drives it."""
+    from transport.gnss_sources import SourceError, open_source, parse_source
+    from rig.vve_live import wait_for_alignment
+    try:
+        source = open_source(parse_source(opts.live, opts.allow_network))
+    except SourceError as exc:
+        raise VveError(str(exc)) from exc
+    explicit = opts.rotation_rad is not None
+    need = QUALITY_NAMES[opts.min_quality.lower()]
+    say(f"VVE live: waiting up to {opts.live_wait_s:g} s for a fix of {need.name.lower()} or better from {opts.live}"
+        + ("" if explicit else " and a heading (HDT, or the car moving 2 m)"))
+    source.start()
+    try:
+        al = wait_for_alignment(source, need, not explicit, opts.live_wait_s, say)
+    finally:
+        source.close()
+    transform = make_transform([al.fix], al.heading_rad or 0.0, sc, opts)
+    st = sc.ego.start
+    if al.heading_rad is None:   # explicit transform: the start heading is the spawn yaw, in ENU
+        _, _, yaw_enu = transform.map_to_enu(st.x_m, st.y_m, st.yaw_rad)
+        heading0 = yaw_to_heading(yaw_enu)
+    else:
+        heading0 = al.heading_rad
+    vve = {"mode": "live", "trace": None, "segment_start_s": None, "live": {"source": opts.live,
+           "allow_network": opts.allow_network},
+           # the receiver's clock is learnt from the arrivals (virtual_env.gnss_pose)
+           "utc_tod_at_start_s": None,
+           "utc_date_at_start": list(al.fix.utc_date) if al.fix.utc_date else _today_utc(),
+           "rate_hz": al.rate_hz, "start_heading_rad": heading0, "transform": _transform_dict(transform),
+           "min_quality": opts.min_quality.upper(), "fix_lost_timeout_s": opts.fix_lost_timeout_s,
+           "actors_moved": [], "map_moved": None}
+    # the alignment's residual, through the very code the ECU and the world run
+    pose = GnssPoseTracker.from_options({**vve, "utc_tod_at_start_s": al.fix.t_s}).add_fix(al.fix)
+    res_m = math.hypot(pose.x_m - st.x_m, pose.y_m - st.y_m) if not explicit else None
+    res_deg = abs(math.degrees(wrap_angle(pose.yaw_rad - st.yaw_rad))) if not explicit else None
+    vve["alignment"] = {"fix": {**fix_record(al.fix), "utc_date": al.fix.utc_date}, "heading_source": al.heading_source,
+                        "heading_deg": None if al.heading_rad is None else math.degrees(al.heading_rad),
+                        "epochs_seen": al.epochs_seen, "waited_s": round(al.waited_s, 3),
+                        "virtual_pose_at_fix_m": [pose.x_m, pose.y_m, pose.yaw_rad],
+                        "residual_m": res_m, "residual_heading_deg": res_deg}
+    say(f"VVE live: aligned on the {al.fix.quality.name.lower()} fix at {al.fix.lat_deg:.7f}, {al.fix.lon_deg:.7f} "
+        f"after {al.waited_s:.1f} s ({al.epochs_seen} epochs at {al.rate_hz:.0f} Hz), heading from the "
+        f"{al.heading_source}" + ("" if explicit else f"; residual {res_m * 1e3:.3f} mm, {res_deg:.4f} deg"))
+    return sc, vve
+
+
 def _prepare_ego(sc: Scenario, opts: VveOptions, say=print) -> tuple[Scenario, dict]:
     if opts.closed_loop:
         return prepare_closed_loop(sc, opts, say)
+    if opts.live is not None:
+        return prepare_live(sc, opts, say)
     fixes, stats = load_trace(opts.trace)
     glitches = stats.glitch_examples
     if stats.glitches:

@@ -82,6 +82,10 @@ class RigProcess:
     def close(self) -> None:
         """Release links; called once, also after errors."""
 
+    def on_start(self, t0_ns: int | None) -> None:
+        """Called once as the run starts: real time, with the CLOCK_MONOTONIC time of frame 0;
+        lockstep, with None."""
+
     def count_sent(self, name: str, n: int = 1) -> None:
         self.sent[name] = self.sent.get(name, 0) + n
 
@@ -127,6 +131,7 @@ class RigProcess:
         try:
             start = self._await_start()
             if start is not None:
+                self.on_start(int(start["t0_ns"]) if self.cfg.time_mode != "lockstep" else None)
                 if self.cfg.time_mode == "lockstep":
                     self._run_lockstep()
                 else:

@@ -43,6 +43,11 @@ def is_gnss_message(name: str) -> bool:
     return name.startswith("GnssTo")
 
 
+def fix_key(fix: GnssFix) -> str:
+    """An epoch's name across processes: its UTC time of day in whole milliseconds."""
+    return str(int(round(fix.t_s * 1000.0)) % 86_400_000)
+
+
 def fix_record(fix: GnssFix) -> dict:
     """The decoded form of an epoch for the recorder (the payload text is recorded beside it)."""
     return {"t_s": fix.t_s, "lat_deg": fix.lat_deg, "lon_deg": fix.lon_deg, "height_m": fix.height_m,

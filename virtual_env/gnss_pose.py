@@ -12,6 +12,11 @@ acceleration are differences between successive fixes. Between fixes the pose is
 the fix's age to the current time along the yaw at the fix's speed and yaw rate (a constant-turn
 arc); the age is the current UTC time of day (the run's start time of day plus the run time) minus
 the fix's UTC time, so a late datagram is carried forward by exactly its lateness.
+
+A live receiver's clock is not the rig's (``utc_tod_at_start_s`` None in the config): the run's
+start time of day is then learnt from the arrivals, as the receiver time minus the run time of
+arrival of the least-delayed fix so far, so that a fix is carried forward by how much later than
+that one it arrived.
 """
 from __future__ import annotations
 
@@ -50,10 +55,11 @@ def tod_difference_s(later_s: float, earlier_s: float) -> float:
 class GnssPoseTracker:
     """Fixes in, virtual poses out (see the module docstring)."""
 
-    def __init__(self, transform: FrameTransform, utc_tod_at_start_s: float, start_heading_rad: float,
+    def __init__(self, transform: FrameTransform, utc_tod_at_start_s: float | None, start_heading_rad: float,
                  min_course_speed_mps: float = 1.0) -> None:
         self.transform = transform
-        self.utc_tod_at_start_s = utc_tod_at_start_s
+        self.learn_clock = utc_tod_at_start_s is None   # a live receiver: learnt from the arrivals
+        self.utc_tod_at_start_s = 0.0 if utc_tod_at_start_s is None else utc_tod_at_start_s
         self.min_course_speed_mps = min_course_speed_mps
         self._heading = start_heading_rad
         self._prev_fix: GnssFix | None = None
@@ -69,11 +75,16 @@ class GnssPoseTracker:
     def now_tod_s(self, t_run_s: float) -> float:
         return (self.utc_tod_at_start_s + t_run_s) % SECONDS_PER_DAY
 
-    def add_fix(self, fix: GnssFix) -> VirtualPose | None:
-        """Take a new fix; returns its pose (at the fix time), or None for a repeated or older epoch."""
+    def add_fix(self, fix: GnssFix, arrival_run_s: float | None = None) -> VirtualPose | None:
+        """Take a new fix; returns its pose (at the fix time), or None for a repeated or older
+        epoch. ``arrival_run_s``: the run time it arrived at (used when the clock is learnt)."""
         prev, prev_pose = self._prev_fix, self.fix_pose
         if prev is not None and tod_difference_s(fix.t_s, prev.t_s) <= 0.0:
             return None
+        if self.learn_clock and arrival_run_s is not None:
+            start = (fix.t_s - arrival_run_s) % SECONDS_PER_DAY
+            if prev is None or tod_difference_s(start, self.utc_tod_at_start_s) > 0.0:
+                self.utc_tod_at_start_s = start
         est = select_heading(fix, prev, min_speed_mps=self.min_course_speed_mps)
         if est.heading_rad is not None:
             self._heading = est.heading_rad

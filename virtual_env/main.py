@@ -54,13 +54,13 @@ class WorldProcess(RigProcess):
         """VVE: every new fix is placed in the virtual world (recorded on ``/world/gnss_fix``: the
         virtual ego path at the fixes); the ego pose of this frame is the latest one carried forward."""
         for got in self.gnss.new_fixes:
-            p = self.tracker.add_fix(got.fix)
+            p = self.tracker.add_fix(got.fix, got.arrival_t_s)
             if p is not None:
                 self.record("/world/gnss_fix", int(round(t_s * 1e9)),
                             {"t_fix_utc_s": p.t_fix_s, "x_m": p.x_m, "y_m": p.y_m, "yaw_rad": p.yaw_rad,
                              "speed_mps": p.speed_mps, "quality": p.quality.name,
                              "heading_source": p.heading_source, "lat_deg": got.fix.lat_deg,
-                             "lon_deg": got.fix.lon_deg})
+                             "lon_deg": got.fix.lon_deg, "height_m": got.fix.height_m})
         self.gnss.new_fixes.clear()
         p = self.tracker.pose_at(t_s)
         if p is not None:

@@ -33,6 +33,15 @@ def _vve(vve: dict | None) -> list[str]:
         q = ", ".join(f"{k} {n}" for k, n in (vve.get("quality_sent") or {}).items())
         lines = [f" VVE {vve['mode']}: {vve['trace']} from {vve['segment_start_s']:.0f} s, "
                  f"{vve['fixes_sent']} fixes sent ({q})"]
+    elif vve["mode"] == "live":
+        live = vve["live"]
+        al, lat = live["alignment"], live["arrival_to_ecu_use_ms"]
+        q = ", ".join(f"{k} {n}" for k, n in (vve.get("quality_sent") or {}).items())
+        lines = [f" VVE live: {live['source']}, {vve['fixes_sent']} fixes forwarded ({q}); aligned after "
+                 f"{al['waited_s']:.1f} s, heading from the {al['heading_source']}"]
+        if lat["fixes"]:
+            lines.append(f" VVE live: arrival to the ECU's use {lat['median']:.2f} ms median, {lat['p99']:.2f} ms p99 "
+                         f"({lat['fixes']} fixes)")
     else:
         lines = [f" VVE {vve['mode']}"]
     mm = vve.get("map_moved")

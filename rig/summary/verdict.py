@@ -62,11 +62,33 @@ def vve_summary(vve: dict, reports: dict, world: dict, frame_s: float) -> dict:
         finding += (f"; the GNSS trace ran out at t={world['gnss_trace_ended_t_s']:.2f} s, before the scenario's "
                     "end, so the run ended there")
     gnss = reports.get("gnss", {})
-    return {"mode": vve["mode"], "trace": vve["trace"], "segment_start_s": round(vve["segment_start_s"], 3),
-            "fixes_sent": gnss.get("fixes_sent"), "quality_sent": gnss.get("quality_sent"),
-            "ecu": ecu.get("vve"), "transform": vve["transform"], "actors_moved": vve["actors_moved"],
-            "map_moved": vve.get("map_moved"),
-            "first_intervention_t_s": first, "contact_t_s": contact, "finding": finding}
+    if gnss.get("source_ended_t_s") is not None:
+        finding += (f"; the live GNSS source ended at t={gnss['source_ended_t_s']:.2f} s "
+                    f"({(gnss.get('source') or {}).get('ended')}), so the run ended there")
+    seg = vve.get("segment_start_s")
+    out = {"mode": vve["mode"], "trace": vve["trace"], "segment_start_s": None if seg is None else round(seg, 3),
+           "fixes_sent": gnss.get("fixes_sent"), "quality_sent": gnss.get("quality_sent"),
+           "ecu": {k: v for k, v in (ecu.get("vve") or {}).items() if k != "fix_use_monotonic_ns"},
+           "transform": vve["transform"], "actors_moved": vve["actors_moved"],
+           "map_moved": vve.get("map_moved"),
+           "first_intervention_t_s": first, "contact_t_s": contact, "finding": finding}
+    if vve["mode"] == "live":
+        out["live"] = {"source": vve["live"]["source"], "alignment": vve["alignment"],
+                       "source_stats": gnss.get("source"), "fixes_before_start": gnss.get("fixes_before_start"),
+                       "source_ended_t_s": gnss.get("source_ended_t_s"),
+                       "arrival_to_ecu_use_ms": arrival_to_use_ms(gnss.get("fix_arrival_monotonic_ns") or {},
+                                                                  (ecu.get("vve") or {}).get("fix_use_monotonic_ns") or {})}
+    return out
+
+
+def arrival_to_use_ms(arrival_ns: dict[str, int], use_ns: dict[str, int]) -> dict:
+    """VVE live: from a fix's arrival at the bridge to the ECU's first use of it, over the fixes
+    both saw (one host, one CLOCK_MONOTONIC): count, median, p99 and max in milliseconds."""
+    lat = sorted((use_ns[k] - a) / 1e6 for k, a in arrival_ns.items() if k in use_ns)
+    if not lat:
+        return {"fixes": 0, "median": None, "p99": None, "max": None}
+    pick = lambda q: round(lat[min(len(lat) - 1, int(q * (len(lat) - 1) + 0.5))], 3)  # noqa: E731
+    return {"fixes": len(lat), "median": pick(0.5), "p99": pick(0.99), "max": round(lat[-1], 3)}
 
 
 def _failed_criterion(scenario, world: dict) -> str | None:
@@ -116,7 +138,9 @@ def verdict_and_reason(scenario, world: dict, problems: list[str], vve_finding: 
     if replay:
         # Open loop: the recorded car cannot react, so there is no pass or fail, only what the ECU did.
         return "replayed", vve_finding["finding"]
+    # VVE live: the real car drove the scenario, so its criteria hold; what the ECU did goes beside them
+    also = f"; {vve_finding['finding']}" if vve_finding and vve_finding["mode"] == "live" else ""
     failed = _failed_criterion(scenario, world)
     if failed is not None:
-        return "fail", failed
-    return "pass", _criteria_met(scenario, world)
+        return "fail", failed + also
+    return "pass", _criteria_met(scenario, world) + also

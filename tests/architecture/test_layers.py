@@ -19,6 +19,7 @@ LAYERS: dict[str, int] = {
     "plant": 3,          # the plant process and the vehicle model
     "recorder": 3,       # the recorder process
     "gnss_replayer": 3,  # the GNSS replayer process (VVE replay)
+    "gnss_bridge": 3,    # the GNSS bridge process (VVE live)
     "ecu": 4,            # the ECU process, its controllers and the training of its agents
     "rig": 5,            # the application: CLI, supervisor, sweep, catalogue, report
 }
