@@ -51,7 +51,8 @@ class EcuProcess(RigProcess):
         sc = self.scenario
         imps = build_impairments(cfg.options.get("impairment", {}), self.name, cfg.seed)
         self.can = CanLinkEnd.open(cfg.can, "ECU", self.sent, self.record, imps, repeat=self.rate_scale)
-        self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("ecu"), cfg.udp_address("world")),
+        self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("ecu"), cfg.udp_address("world"),
+                                          allow_non_loopback=cfg.allow_network),
                               sends=[udp_codec.EgoState.NAME], receives=[udp_codec.ObjectList.NAME],
                               sent=self.sent, record=self.record, impairments=imps, repeat=self.rate_scale)
         self.udp.on_message = self._on_datagram

@@ -30,7 +30,11 @@ def records_written(run_dir: Path) -> int | None:
 def recovery_report(run_dir: Path) -> dict:
     """What a stream reader gets back from an unfinished ``run.mcap``, against what was written:
     {"complete", "written", "recovered", "recovered_pct"} (``written`` None if unknown)."""
-    recovered, complete = recover_messages(Path(run_dir) / "run.mcap")
+    path = Path(run_dir) / "run.mcap"
+    if not path.exists():   # the recorder never started (the run failed before it)
+        return {"complete": False, "written": records_written(run_dir), "recovered": 0, "recovered_pct": None,
+                "missing": True}
+    recovered, complete = recover_messages(path)
     written = records_written(run_dir)
     pct = round(100.0 * len(recovered) / written, 2) if written else None
     return {"complete": complete, "written": written, "recovered": len(recovered), "recovered_pct": pct}

@@ -21,7 +21,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
                          can_host=args.can_host, can_port=args.can_port, seed=args.seed,
                          progress=not args.quiet, lateral=args.lateral,
                          impairment=impairment_from_args(args), rate_scale=args.rate_scale,
-                         vve=vve_from_args(args))
+                         vve=vve_from_args(args), deployment=args.deployment, allow_network=args.allow_network)
         return up(opts)
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
@@ -281,6 +281,11 @@ def _add_up_parser(sub) -> None:
     u.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     u.add_argument("--lateral", default=None, help="lateral controller (overrides the scenario's ecu.lateral)")
     u.add_argument("--quiet", action="store_true", help="no progress line")
+    u.add_argument("--deployment", type=Path, default=None, metavar="FILE",
+                   help="which host each process runs on (TOML: [hosts.NAME] address, launch; [processes]); "
+                        "default: all on this machine, loopback")
+    u.add_argument("--allow-network", action="store_true",
+                   help="let a --deployment put the rig's traffic (UDP, CAN over IP, Zenoh) off loopback")
     u.add_argument("--rate-scale", type=_rate_scale, default=1, metavar="N",
                    help="load test: send every periodic CAN frame and datagram N times per cycle (1-100)")
     _add_impairment_options(u)

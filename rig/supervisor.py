@@ -25,6 +25,7 @@ from datetime import datetime
 from pathlib import Path
 
 from runtime.output_dir import check_output_dir, make_output_dir
+from rig.deployment import Deployment, load_deployment
 from rig.process_table import CAN_BUS_MODULE, processes_for
 from rig.summary import build_summary, format_summary
 from rig.vve import VveOptions, prepare_vve
@@ -33,6 +34,7 @@ from runtime.errors import RigError, RigInitializationError, RigOperationError, 
 from runtime.run_config import CanConfig, RunConfig
 from runtime.scenario import Scenario, load_scenario
 from transport.message_table import message_consumers
+from transport.udp_link import is_loopback
 
 log = logging.getLogger("rig")
 
@@ -67,6 +69,8 @@ class UpOptions:
     impairment: dict = field(default_factory=dict)      # link -> ImpairmentSpec.to_dict()
     rate_scale: int = 1                                 # every periodic message sent this many times per cycle
     vve: VveOptions | None = None                     # VVE mode: a recorded GNSS trace plays the car
+    deployment: Path | None = None                      # --deployment FILE: processes on the lab's hosts
+    allow_network: bool = False                         # --allow-network: a deployment may leave loopback
     options: dict = field(default_factory=dict)
 
 
@@ -80,9 +84,11 @@ def _die_with_parent() -> None:
         pass
 
 
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
+def free_port(kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1") -> int:
+    """A port free on ``host`` now (an address of this machine; for another host's, a number that
+    is free here, which a bind there confirms or refuses with a clear message)."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind) as s:
+        s.bind((host, 0))
         return s.getsockname()[1]
 
 
@@ -116,6 +122,8 @@ class Supervisor:
         self._check_controllers()
         if opts.out is not None:
             check_output_dir(opts.out, "run", opts.replace)
+        self.deployment = (load_deployment(opts.deployment, opts.allow_network) if opts.deployment
+                           else Deployment())
         self.vve: dict | None = None
         if opts.vve is not None and opts.vve.live is not None and not opts.realtime:
             # a receiver on a car does not wait for lockstep's simulated clock
@@ -158,7 +166,8 @@ class Supervisor:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
+        launch = list(self.deployment.launch_of(name))   # e.g. ip netns exec HOST, or ssh HOST
+        p = subprocess.Popen([*launch, sys.executable, "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
                              stdin=subprocess.DEVNULL, env=env, start_new_session=True,
                              preexec_fn=_die_with_parent)
         logf.close()
@@ -173,7 +182,9 @@ class Supervisor:
         if o.can_interface == "auto":
             ready = self.run_dir / "canbus.port"
             ready.unlink(missing_ok=True)
-            self._spawn("canbus", CAN_BUS_MODULE, ["--host", "127.0.0.1", "--port", "0", "--ready-file", str(ready)])
+            host = self.deployment.supervisor.address   # every host reaches the bus server over IP
+            self._spawn("canbus", CAN_BUS_MODULE, ["--host", host, "--port", "0", "--ready-file", str(ready),
+                                                   *(["--allow-non-loopback"] if not is_loopback(host) else [])])
             deadline = time.monotonic() + 20
             while not ready.exists() or not ready.read_text().strip():
                 if self.procs["canbus"].poll() is not None or time.monotonic() > deadline:
@@ -181,9 +192,10 @@ class Supervisor:
                                                  f"{self.run_dir / 'logs' / 'canbus.log'}")
                 time.sleep(0.02)
             port = int(ready.read_text().strip())
-            return CanConfig("socketcand", o.can_channel, "127.0.0.1", port,
-                             f"SocketCAN {o.can_channel} not found in this kernel; using the rig's loopback "
-                             f"virtual CAN bus (socketcand protocol on 127.0.0.1:{port})")
+            return CanConfig("socketcand", o.can_channel, host, port,
+                             f"SocketCAN {o.can_channel} not found in this kernel; using the rig's "
+                             f"{'loopback ' if is_loopback(host) else ''}virtual CAN bus (socketcand protocol "
+                             f"on {host}:{port})")
         return CanConfig(o.can_interface, o.can_channel, o.can_host, o.can_port,
                          f"python-can interface {o.can_interface!r} channel {o.can_channel!r}")
 
@@ -204,12 +216,15 @@ class Supervisor:
                 raise ScenarioError(self.scenario.path, f"ecu.params.{slot}", str(exc)) from exc
 
     def _udp_ports(self) -> dict[str, list]:
-        """The UDP sockets of the run, each bound on loopback: ECU and world, and in VVE mode the
-        GNSS sender's one socket per destination (``gnss_<dest>``) and each receiver's (``<dest>_gnss``)."""
-        names = ["ecu", "world"]
+        """The UDP sockets of the run, each bound on its process's host (loopback unless a deployment
+        says otherwise): ECU and world, and in VVE mode the GNSS sender's one socket per destination
+        (``gnss_<dest>``; the replayer's or bridge's, in closed loop the plant's) and each receiver's
+        (``<dest>_gnss``)."""
+        owners = {"ecu": "ecu", "world": "world"}
         if self.vve:
-            names += ["gnss_ecu", "gnss_world", "ecu_gnss", "world_gnss"]
-        return {n: ["127.0.0.1", free_port(socket.SOCK_DGRAM)] for n in names}
+            sender = "plant" if self.vve["mode"] == "closed_loop" else "gnss"
+            owners.update(gnss_ecu=sender, gnss_world=sender, ecu_gnss="ecu", world_gnss="world")
+        return {n: [self.deployment.address_of(p), free_port(socket.SOCK_DGRAM)] for n, p in owners.items()}
 
     def _configure(self) -> RunConfig:
         from plant.fmu_build import ensure_fmu
@@ -222,16 +237,20 @@ class Supervisor:
         self._say(f"CAN: {can_cfg.description}")
         cfg = RunConfig(
             run_id=uuid.uuid4().hex[:12], run_dir=str(self.run_dir.resolve()),
-            zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
+            zenoh_endpoint=f"tcp/{self._zenoh_host()}:{free_port(host=self.deployment.supervisor.address)}",
             time_mode="realtime" if self.opts.realtime else "lockstep", dt_s=DT_S,
             seed=self.scenario.seed if self.opts.seed is None else self.opts.seed,
             safety=self.opts.safety, can=can_cfg,
-            udp=self._udp_ports(),
+            udp=self._udp_ports(), allow_network=self.deployment.leaves_loopback,
             scenario=self.scenario.to_dict(), fmu_path=str(fmu),
             options={**self.opts.options, "impairment": self.opts.impairment,
                      "rate_scale": self.opts.rate_scale, **({"vve": self.vve} if self.vve else {})})
         cfg.write(self.run_dir / "config.json")
         return cfg
+
+    def _zenoh_host(self) -> str:
+        host = self.deployment.supervisor.address
+        return f"[{host}]" if ":" in host else host
 
     def _main_thread(self, name: str) -> tuple[str, int] | None:
         """(state, user + system CPU ticks) of a process's main thread, from /proc."""
@@ -511,7 +530,7 @@ class Supervisor:
         t_wall = time.monotonic()
         try:
             cfg = self._configure()
-            self.cp = ControlPlane(open_session("router", cfg.zenoh_endpoint), cfg.run_id)
+            self.cp = ControlPlane(open_session("router", cfg.zenoh_endpoint, cfg.allow_network), cfg.run_id)
             self._health_q = self.cp.subscribe_queue("health", "*")
             self._reports_q = self.cp.subscribe_queue("report", "*")
             for spec in self.processes:

@@ -29,10 +29,14 @@ from runtime.errors import RigInitializationError
 _REC = struct.Struct("<HIq")  # topic length, data length, log time ns
 
 
-def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
+def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
+                 allow_network: bool = False) -> zenoh.Config:
+    """``allow_network``: a deployment across hosts (``--allow-network``) puts the router on the
+    supervisor's host address; otherwise only loopback endpoints are accepted."""
     for ep in (listen or []) + (connect or []):
-        if not (ep.startswith("tcp/127.") or ep.startswith("tcp/[::1]")):
-            raise ValueError(f"Zenoh endpoint {ep!r} is not on loopback; the rig keeps its control plane on this machine")
+        if not allow_network and not (ep.startswith("tcp/127.") or ep.startswith("tcp/[::1]")):
+            raise ValueError(f"Zenoh endpoint {ep!r} is not on loopback; the rig keeps its control plane on this "
+                             "machine unless a deployment across hosts is allowed (--allow-network)")
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -42,12 +46,12 @@ def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[st
     return c
 
 
-def open_session(mode: str, endpoint: str) -> zenoh.Session:
+def open_session(mode: str, endpoint: str, allow_network: bool = False) -> zenoh.Session:
     """The supervisor's router (``mode='router'``, listening) or a process's client session."""
     try:
         if mode == "router":
-            return zenoh.open(zenoh_config("router", listen=[endpoint]))
-        return zenoh.open(zenoh_config("client", connect=[endpoint]))
+            return zenoh.open(zenoh_config("router", listen=[endpoint], allow_network=allow_network))
+        return zenoh.open(zenoh_config("client", connect=[endpoint], allow_network=allow_network))
     except zenoh.ZError as exc:
         raise RigInitializationError(f"cannot open the Zenoh {mode} session on {endpoint}: {exc} "
                                      "(is the port in use?)") from exc

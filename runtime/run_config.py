@@ -32,6 +32,7 @@ class RunConfig:
     fmu_path: str = ""
     realtime_t0_ns: int = 0   # set in the start command, not here
     options: dict = field(default_factory=dict)
+    allow_network: bool = False  # a deployment puts processes off loopback (--allow-network)
 
     def __post_init__(self) -> None:
         if self.time_mode not in TIME_MODES:

@@ -160,7 +160,8 @@ def open_gnss_sender(cfg, sent: dict, record):
     """The run's GNSS stream out (the replayer's, or the closed-loop plant's): one socket per
     destination (``gnss_<dest>`` to ``<dest>_gnss``), with the ``gnss-<dest>`` impairments."""
     imps = build_impairments(cfg.options.get("impairment", {}), "gnss", cfg.seed)
-    endpoints = {dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"))
+    endpoints = {dest: UdpEndpoint(cfg.udp_address(f"gnss_{dest}"), cfg.udp_address(f"{dest}_gnss"),
+                                   allow_non_loopback=cfg.allow_network)
                  for dest in ("ecu", "world")}
     mirror = cfg.options["vve"].get("mirror")
     if mirror:  # --gnss-mirror: gpsd or a logger listens to the run (counted as GnssToMirror)
@@ -172,5 +173,6 @@ def open_gnss_sender(cfg, sent: dict, record):
 
 def open_gnss_receiver(cfg, dest: str) -> "GnssLinkEnd":
     """``dest``'s ("ecu" or "world") end of the run's GNSS stream."""
-    return GnssLinkEnd(UdpEndpoint(cfg.udp_address(f"{dest}_gnss"), cfg.udp_address(f"gnss_{dest}")), dest,
+    return GnssLinkEnd(UdpEndpoint(cfg.udp_address(f"{dest}_gnss"), cfg.udp_address(f"gnss_{dest}"),
+                                   allow_non_loopback=cfg.allow_network), dest,
                        cfg.options["vve"]["rate_hz"])

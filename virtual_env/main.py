@@ -28,7 +28,8 @@ class WorldProcess(RigProcess):
     def __init__(self, cfg: RunConfig) -> None:
         super().__init__(cfg)
         self.world = World(self.scenario, cfg.dt_s, cfg.seed)
-        self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("world"), cfg.udp_address("ecu")),
+        self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("world"), cfg.udp_address("ecu"),
+                                          allow_non_loopback=cfg.allow_network),
                               sends=[udp_codec.ObjectList.NAME], receives=[udp_codec.EgoState.NAME],
                               sent=self.sent, record=self.record,
                               impairments=build_impairments(cfg.options.get("impairment", {}), self.name, cfg.seed))

@@ -24,6 +24,16 @@ def _timing(sup, sim_s: float, wall_total_s: float, reports: dict) -> dict:
     }
 
 
+def _deployment(sup) -> dict:
+    """Where the processes ran (``--deployment``), host and address per process."""
+    dep = getattr(sup, "deployment", None)
+    if dep is None or not dep.hosts:
+        return {"source": "loopback (one host)", "hosts": {}}
+    return {"source": dep.source, "leaves_loopback": dep.leaves_loopback,
+            "hosts": {p: {"host": dep.host_of(p).name, "address": dep.address_of(p)}
+                      for p in [*sup.procs, "supervisor"]}}
+
+
 def build_summary(sup, wall_total_s: float) -> dict:
     """``summary.json`` of the run the supervisor ``sup`` ran (its reports, options and timing)."""
     reports = sup.reports
@@ -50,6 +60,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "lateral": world.get("lateral", {}),
         **_timing(sup, sim_s, wall_total_s, reports),
         "can_bus": sup.can_description,
+        "deployment": _deployment(sup),
         "can_bus_load": can_bus_load(links.get("can", {}), sim_s),
         "rate_scale": sup.opts.rate_scale,
         "links": links,

@@ -90,6 +90,10 @@ def _tracking_and_time(s: dict) -> list[str]:
 
 def _can_bus(s: dict) -> list[str]:
     lines = []
+    hosts = (s.get("deployment") or {}).get("hosts") or {}
+    if hosts:
+        lines.append(" hosts: " + ", ".join(f"{p} {h['host']} ({h['address']})" for p, h in hosts.items()
+                                             if p != "canbus"))
     if s.get("can_bus"):
         lines.append(f" CAN: {s['can_bus']}")
     load = s.get("can_bus_load")

@@ -17,7 +17,9 @@ def rig_problems(sup, reports: dict, recorder: dict | None) -> tuple[list[str], 
     recovery = None
     if sup.procs and recorder is None:
         recovery = recovery_report(sup.run_dir)
-        if recovery["complete"]:
+        if recovery.get("missing"):
+            problems.append("the recorder did not report and wrote no run.mcap")
+        elif recovery["complete"]:
             problems.append("the recorder did not report")
         else:
             known = (f"{recovery['recovered']} of {recovery['written']} records written "
