@@ -29,7 +29,7 @@ from rig.deployment import Deployment, load_deployment
 from rig.process_table import CAN_BUS_MODULE, processes_for
 from rig.summary import build_summary, format_summary
 from rig.vve import VveOptions, prepare_vve
-from runtime.control_plane import ControlPlane, key_source, open_session
+from runtime.control_plane import ControlPlane, key_source, open_session, write_credentials
 from runtime.errors import RigError, RigInitializationError, RigOperationError, RigTimeoutError
 from runtime.run_config import CanConfig, RunConfig
 from runtime.scenario import Scenario, load_scenario
@@ -241,7 +241,10 @@ class Supervisor:
             time_mode="realtime" if self.opts.realtime else "lockstep", dt_s=DT_S,
             seed=self.scenario.seed if self.opts.seed is None else self.opts.seed,
             safety=self.opts.safety, can=can_cfg,
-            udp=self._udp_ports(), allow_network=self.deployment.leaves_loopback,
+            udp=self._udp_ports(), allow_network=self.deployment.leaves_loopback, wall_t0_ns=time.time_ns(),
+            # off loopback the control plane admits only sessions with this run's credentials
+            zenoh_auth_file=str(write_credentials(self.run_dir / "zenoh.credentials"))
+            if self.deployment.leaves_loopback else "",
             scenario=self.scenario.to_dict(), fmu_path=str(fmu),
             options={**self.opts.options, "impairment": self.opts.impairment,
                      "rate_scale": self.opts.rate_scale, **({"vve": self.vve} if self.vve else {})})
@@ -530,7 +533,7 @@ class Supervisor:
         t_wall = time.monotonic()
         try:
             cfg = self._configure()
-            self.cp = ControlPlane(open_session("router", cfg.zenoh_endpoint, cfg.allow_network), cfg.run_id)
+            self.cp = ControlPlane(open_session("router", cfg.zenoh_endpoint, cfg.allow_network, cfg.zenoh_auth_file or None), cfg.run_id)
             self._health_q = self.cp.subscribe_queue("health", "*")
             self._reports_q = self.cp.subscribe_queue("report", "*")
             for spec in self.processes:
@@ -562,6 +565,7 @@ class Supervisor:
             self._terminate_all()
             if self.cp is not None:
                 self.cp.close()
+            (self.run_dir / "zenoh.credentials").unlink(missing_ok=True)   # good for this run only
             signal.signal(signal.SIGINT, prev)
             signal.signal(signal.SIGTERM, prev_term)
         try:

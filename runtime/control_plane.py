@@ -18,8 +18,11 @@ Key space (one run id per rig, so two rigs on one machine cannot cross-talk)::
 from __future__ import annotations
 
 import json
+import os
 import queue
+import secrets
 import struct
+from pathlib import Path
 from typing import Any, Iterator
 
 import zenoh
@@ -30,9 +33,12 @@ _REC = struct.Struct("<HIq")  # topic length, data length, log time ns
 
 
 def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
-                 allow_network: bool = False) -> zenoh.Config:
+                 allow_network: bool = False, auth_file: str | None = None) -> zenoh.Config:
     """``allow_network``: a deployment across hosts (``--allow-network``) puts the router on the
-    supervisor's host address; otherwise only loopback endpoints are accepted."""
+    supervisor's host address; otherwise only loopback endpoints are accepted. ``auth_file``: the
+    run's credentials (``user:password``, see :func:`write_credentials`): the router admits only
+    sessions that prove them (Zenoh's user-password authentication, a challenge, no password on
+    the wire), and a client presents them."""
     for ep in (listen or []) + (connect or []):
         if not allow_network and not (ep.startswith("tcp/127.") or ep.startswith("tcp/[::1]")):
             raise ValueError(f"Zenoh endpoint {ep!r} is not on loopback; the rig keeps its control plane on this "
@@ -43,18 +49,35 @@ def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[st
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("listen/endpoints", json.dumps(listen or []))
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
+    if auth_file:
+        user, _, password = Path(auth_file).read_text().strip().partition(":")
+        auth = {"user": user, "password": password}
+        if mode == "router":
+            auth["dictionary_file"] = str(auth_file)
+        c.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     return c
 
 
-def open_session(mode: str, endpoint: str, allow_network: bool = False) -> zenoh.Session:
+def write_credentials(path: Path) -> Path:
+    """A new random ``user:password`` for one run, readable by this user only."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(f"rig:{secrets.token_urlsafe(24)}\n")
+    return path
+
+
+def open_session(mode: str, endpoint: str, allow_network: bool = False, auth_file: str | None = None) -> zenoh.Session:
     """The supervisor's router (``mode='router'``, listening) or a process's client session."""
     try:
         if mode == "router":
-            return zenoh.open(zenoh_config("router", listen=[endpoint], allow_network=allow_network))
-        return zenoh.open(zenoh_config("client", connect=[endpoint], allow_network=allow_network))
+            return zenoh.open(zenoh_config("router", listen=[endpoint], allow_network=allow_network,
+                                           auth_file=auth_file))
+        return zenoh.open(zenoh_config("client", connect=[endpoint], allow_network=allow_network,
+                                       auth_file=auth_file))
     except zenoh.ZError as exc:
         raise RigInitializationError(f"cannot open the Zenoh {mode} session on {endpoint}: {exc} "
-                                     "(is the port in use?)") from exc
+                                     + ("(wrong or missing credentials?)" if auth_file else "(is the port in use?)")) from exc
 
 
 class ControlPlane:

@@ -64,7 +64,7 @@ class RigProcess:
         self.records_published = 0
         self.stop_requested = False
         self.clock_stats = ClockStats()
-        self.cp = ControlPlane(open_session("client", cfg.zenoh_endpoint, cfg.allow_network), cfg.run_id)
+        self.cp = ControlPlane(open_session("client", cfg.zenoh_endpoint, cfg.allow_network, cfg.zenoh_auth_file or None), cfg.run_id)
         self._cmd = self.cp.subscribe_queue("cmd")
         self._ticks = self.cp.subscribe_queue("tick")
         self._last_op: str | None = None

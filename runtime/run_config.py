@@ -31,8 +31,10 @@ class RunConfig:
     scenario: dict            # runtime.scenario.Scenario.to_dict()
     fmu_path: str = ""
     realtime_t0_ns: int = 0   # set in the start command, not here
+    wall_t0_ns: int = 0       # the run's start on the wall clock (time.time_ns(), once): the recording's time base
     options: dict = field(default_factory=dict)
     allow_network: bool = False  # a deployment puts processes off loopback (--allow-network)
+    zenoh_auth_file: str = ""    # off loopback: the run's control-plane credentials (user:password, 0600)
 
     def __post_init__(self) -> None:
         if self.time_mode not in TIME_MODES:

@@ -93,6 +93,30 @@ def _pids_in(ns: str) -> list[str]:
     return cmds
 
 
+STRANGER = """
+import json, sys, zenoh
+from runtime.control_plane import zenoh_config
+ep = json.load(open(sys.argv[1]))["zenoh_endpoint"]
+auth = sys.argv[2] if len(sys.argv) > 2 else None
+try:
+    s = zenoh.open(zenoh_config("client", connect=[ep], allow_network=True, auth_file=auth))
+except zenoh.ZError:
+    print("REFUSED")
+else:
+    s.put("rig/not-this-run/probe", b"{}")
+    print("OPEN")
+    s.close()
+"""
+
+
+def _stranger(ns: str, config: Path, auth: Path | None = None) -> str:
+    """A Zenoh client on another host of the lab network: what the run's router lets it do."""
+    import sys
+    args = [IP, "netns", "exec", ns, sys.executable, "-c", STRANGER, str(config), *([str(auth)] if auth else [])]
+    return subprocess.run(args, capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}).stdout.strip()
+
+
 def _link_counts(summary: dict) -> dict:
     return {(kind, msg): (c.get("sent"), c.get("received"), c.get("dropped"))
             for kind, msgs in summary["links"].items() for msg, c in msgs.items()}
@@ -105,14 +129,25 @@ def test_fars145_across_four_network_namespaces_matches_one_host(lab_network, fa
                           "--deployment", str(dep), "--allow-network", "--out", str(out), "--quiet"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
     seen: dict[str, str] = {}
+    strangers: dict[str, str] = {}
     while p.poll() is None:   # each process really runs in its host's namespace
         for name, module in (("plant", "plant.main"), ("ecu", "ecu.main"), ("world", "virtual_env.main")):
             if name not in seen and any(module in c for c in _pids_in(f"{prefix}{name}")):
                 seen[name] = f"{prefix}{name}"
+        if len(seen) == 3 and not strangers and (out / "zenoh.credentials").exists():
+            # the control plane off loopback: a session without the run's credentials is shut out
+            wrong = tmp_path / "wrong.credentials"
+            wrong.write_text("rig:not-the-password\n")
+            strangers = {"none": _stranger(f"{prefix}world", out / "config.json"),
+                         "wrong": _stranger(f"{prefix}world", out / "config.json", wrong),
+                         # the control: with the run's own credentials the same client gets in
+                         "right": _stranger(f"{prefix}world", out / "config.json", out / "zenoh.credentials")}
         time.sleep(0.1)
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 0, stderr[-3000:] + stdout[-3000:]
     assert set(seen) == {"plant", "ecu", "world"}, seen
+    assert strangers == {"none": "REFUSED", "wrong": "REFUSED", "right": "OPEN"}, strangers
+    assert not (out / "zenoh.credentials").exists()   # good for that run only
     s = json.loads((out / "summary.json").read_text())
     one = fars145_safe.summary
     assert (s["verdict"], s["min_distance_m"]) == (one["verdict"], one["min_distance_m"])
