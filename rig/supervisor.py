@@ -45,6 +45,10 @@ HANG_TIMEOUT_S = 0.4        # after that, a process that does not answer for thi
 # ... unless its main thread is running and using CPU (busy on a loaded machine, not stopped or
 # stuck waiting): such a process gets more time, up to this long without an answer
 BUSY_LIMIT_S = 5.0
+# A silent process that sleeps (state S) waits on something: on a loaded machine, often a peer
+# that is itself starved (a Zenoh publish that blocks while the subscriber cannot keep up, a TCP
+# send); a deadlock looks the same, so it gets this long, not BUSY_LIMIT_S.
+WAITING_LIMIT_S = 2.0
 REPORT_TIMEOUT_S = 10.0
 STOP_GRACE_S = 3.0
 DT_S = 0.01
@@ -267,14 +271,17 @@ class Supervisor:
     def _busy(self, names, silent_since: float) -> set[str]:
         """Those of ``names`` whose main thread is running or waiting for a CPU (state R or D), or
         has used CPU since the last look and is not stopped, while they have been silent for less
-        than ``BUSY_LIMIT_S``: slow (a loaded machine), not stopped or stuck waiting."""
+        than ``BUSY_LIMIT_S``; or sleeps (state S), silent for less than ``WAITING_LIMIT_S``: slow
+        (a loaded machine), not stopped or stuck waiting."""
         busy = set()
-        if time.monotonic() - silent_since >= BUSY_LIMIT_S:
+        silent_s = time.monotonic() - silent_since
+        if silent_s >= BUSY_LIMIT_S:
             return busy
         for n in names:
             now = self._main_thread(n)
             last = self._cpu_seen.get(n)
-            if now is not None and (now[0] in "RD" or (now[0] not in "Tt" and last is not None and now[1] > last)):
+            if now is not None and (now[0] in "RD" or (now[0] not in "Tt" and last is not None and now[1] > last)
+                                    or (now[0] == "S" and silent_s < WAITING_LIMIT_S)):
                 busy.add(n)
             if now is not None:
                 self._cpu_seen[n] = now[1]
