@@ -187,7 +187,11 @@ class Supervisor:
             ready = self.run_dir / "canbus.port"
             ready.unlink(missing_ok=True)
             host = self.deployment.supervisor.address   # every host reaches the bus server over IP
+            # the server names its clients (the run's processes by their --config, the rest as
+            # strangers) in RUN/canbus.json, which the summary reads
             self._spawn("canbus", CAN_BUS_MODULE, ["--host", host, "--port", "0", "--ready-file", str(ready),
+                                                   "--report-file", str(self.run_dir / "canbus.json"),
+                                                   "--run-dir", str(self.run_dir),
                                                    *(["--allow-non-loopback"] if not is_loopback(host) else [])])
             deadline = time.monotonic() + 20
             while not ready.exists() or not ready.read_text().strip():

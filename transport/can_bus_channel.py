@@ -1,9 +1,10 @@
 """The state of the rig's virtual CAN bus: its clients, its frames, and per channel arbitration and bus load.
 
 A :class:`BusClient` is one TCP connection of :mod:`transport.socketcand_server` (its buffers,
-handshake state and counters). A :class:`BusChannel` is the state of one bus (one socketcand
-channel name): its raw-mode members, its counters, the sliding window of bits for the bus load
-and, with the timing model, the frames waiting for the bus and the one being transmitted. No I/O
+handshake state, counters, and who is at the other end: :class:`PeerIdentity`). A
+:class:`BusChannel` is the state of one bus (one socketcand channel name): its raw-mode members,
+its counters, the sliding window of bits for the bus load and, with the timing model, the frames
+waiting for the bus and the one being transmitted. No I/O
 and no clock of their own: the server passes the times in and holds the lock.
 """
 
@@ -14,7 +15,22 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Iterator
 
-__all__ = ["BusChannel", "BusClient", "BusFrame"]
+__all__ = ["BusChannel", "BusClient", "BusFrame", "PeerIdentity"]
+
+
+@dataclass(slots=True)
+class PeerIdentity:
+    """Who is at the other end of a connection, as far as the server could tell (see
+    ``socketcand_server.identify_peer``). ``how`` says how it was found, or why not."""
+    how: str = "pending"
+    pid: int | None = None
+    ppid: int | None = None
+    uid: int | None = None
+    cmdline: list[str] | None = None
+    module: str | None = None     # the ``-m`` module (or a rig module named in the command line)
+    config: str | None = None     # the ``--config`` path, resolved against the process's cwd
+    own: bool = False             # a process of this run (its --config is the run's config.json)
+    name: str | None = None       # the rig's name for it ("plant", "ecu", ...) or the stranger's
 
 
 @dataclass(eq=False, slots=True)
@@ -22,6 +38,12 @@ class BusClient:
     sock: socket.socket
     peer: str
     number: int
+    connected_at: float = 0.0      # time.time()
+    connected_mono: float = 0.0    # time.monotonic()
+    disconnected_at: float | None = None
+    disconnected_mono: float | None = None
+    disconnect_reason: str | None = None
+    identity: PeerIdentity = field(default_factory=PeerIdentity)
     inbuf: bytearray = field(default_factory=bytearray)
     outbuf: bytearray = field(default_factory=bytearray)
     channel: str | None = None
@@ -32,7 +54,12 @@ class BusClient:
     frames_in: int = 0
     frames_out: int = 0
     frames_dropped: int = 0
+    replies_dropped: int = 0   # answers not queued: the client does not read them
     parse_errors: int = 0
+    errors: dict[str, int] = field(default_factory=dict)        # parse errors by kind
+    frames_from: dict[int, int] = field(default_factory=dict)   # frames received, by arbitration key
+    bytes_in: int = 0
+    bytes_out: int = 0
 
 
 @dataclass(slots=True)

@@ -14,46 +14,71 @@ This module is the framing and parsing, without sockets or state: :func:`take_co
 next command out of a client's input buffer, :func:`parse_send` reads a ``send`` command and
 :func:`format_frame` writes a ``frame`` line. The server (:mod:`transport.socketcand_server`)
 keeps the connections and the handshake.
+
+Every complaint about the input has a *kind* (one of :data:`ERROR_KINDS`, a short stable word
+the server counts per client) and a message (what exactly was wrong, for the log).
 """
 
 from __future__ import annotations
 
-__all__ = ["MAX_TOKEN_BYTES", "ProtocolError", "format_frame", "parse_send", "take_command"]
+__all__ = ["ERROR_KINDS", "MAX_TOKEN_BYTES", "ProtocolError", "format_frame", "parse_send",
+           "take_command"]
 
 MAX_TOKEN_BYTES = 512  # longest legal command is ~60 bytes
 
+# The kinds of malformed input, as counted per client (framing, then command, then ``send``).
+ERROR_KINDS = (
+    "outside_brackets",    # bytes outside any < ... >
+    "unterminated",        # a '<' with no '>' before the next '<'
+    "too_long",            # more than MAX_TOKEN_BYTES without a '>'
+    "non_ascii",           # a command that is not ASCII
+    "empty",               # < >
+    "unsupported",         # an unknown command, or one out of place (open twice, send before open, ...)
+    "bad_channel",         # open with a channel name that is not printable or longer than 64
+    "send_short",          # send without id or dlc
+    "bad_hex",             # a number in a send that is not hexadecimal
+    "bad_id",              # a standard id above 0x7FF, or an id of 4..7 or more than 8 digits
+    "bad_dlc",             # dlc above 8, of more than one digit, or not the number of data bytes
+    "bad_byte",            # a data byte of more than two hex digits
+)
+
 
 class ProtocolError(ValueError):
-    """A malformed command; the message says what is wrong with it."""
+    """A malformed command; the message says what is wrong with it, ``kind`` which of
+    :data:`ERROR_KINDS` it is."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
 
 
-def take_command(buf: bytearray) -> tuple[list[str], bytes | None, bool]:
+def take_command(buf: bytearray) -> tuple[list[tuple[str, str]], bytes | None, bool]:
     """Remove the next ``< ... >`` command from the front of ``buf`` (in place).
 
     Returns ``(errors, token, more)``: what was wrong with the input skipped on the way (one
-    message per skip, in order), the text between the brackets (None when no complete command is
-    there) and whether to call again (False when ``buf`` holds nothing more to take yet).
+    ``(kind, message)`` per skip, in order), the text between the brackets (None when no complete
+    command is there) and whether to call again (False when ``buf`` holds nothing more to take yet).
     """
-    errors: list[str] = []
+    errors: list[tuple[str, str]] = []
     start = buf.find(b"<")
     if start < 0:
         if buf.strip():
-            errors.append(f"data outside < >: {bytes(buf[:60])!r}")
+            errors.append(("outside_brackets", f"data outside < >: {bytes(buf[:60])!r}"))
         buf.clear()
         return errors, None, False
     if start > 0:
         if buf[:start].strip():
-            errors.append(f"data outside < >: {bytes(buf[:min(start, 60)])!r}")
+            errors.append(("outside_brackets", f"data outside < >: {bytes(buf[:min(start, 60)])!r}"))
         del buf[:start]
     end = buf.find(b">", 1)
     nested = buf.find(b"<", 1, end if end >= 0 else len(buf))
     if nested >= 0:
-        errors.append(f"unterminated command: {bytes(buf[:min(nested, 60)])!r}")
+        errors.append(("unterminated", f"unterminated command: {bytes(buf[:min(nested, 60)])!r}"))
         del buf[:nested]
         return errors, None, True
     if end < 0:
         if len(buf) > MAX_TOKEN_BYTES:
-            errors.append(f"command longer than {MAX_TOKEN_BYTES} bytes")
+            errors.append(("too_long", f"command longer than {MAX_TOKEN_BYTES} bytes"))
             buf.clear()
         return errors, None, False
     token = bytes(buf[1:end])
@@ -65,23 +90,27 @@ def parse_send(words: list[str]) -> tuple[int, bool, bytes]:
     """``(can_id, is_extended_id, data)`` of the words of a ``send`` command (classic CAN only);
     ProtocolError if it is malformed."""
     if len(words) < 3:
-        raise ProtocolError(f"send needs id and dlc: {' '.join(words)[:60]!r}")
+        raise ProtocolError("send_short", f"send needs id and dlc: {' '.join(words)[:60]!r}")
     id_text, dlc_text = words[1], words[2]
+    byte_words = words[3:]
+    if any(len(b) > 2 for b in byte_words):
+        raise ProtocolError("bad_byte", f"data byte out of range in {' '.join(words)[:60]!r}")
     try:
+        # isalnum() first: int(..., 16) also takes a sign and underscores ("+1", "1_0")
+        if not (id_text.isalnum() and dlc_text.isalnum()):
+            raise ValueError
         can_id = int(id_text, 16)
         dlc = int(dlc_text, 16)
-        data = bytes(int(b, 16) for b in words[3:])
+        # fromhex() takes hex digits only; a one-digit byte is padded ("0" -> "00")
+        data = bytes.fromhex("".join(b if len(b) == 2 else "0" + b for b in byte_words))
     except ValueError:
-        raise ProtocolError(f"bad hex in {' '.join(words)[:60]!r}") from None
+        raise ProtocolError("bad_hex", f"bad hex in {' '.join(words)[:60]!r}") from None
     extended = len(id_text) == 8
-    if (not extended and len(id_text) > 3) or can_id < 0 \
-            or can_id > (0x1FFFFFFF if extended else 0x7FF):
-        raise ProtocolError(f"bad CAN id {id_text!r}")
+    if (not extended and len(id_text) > 3) or can_id > (0x1FFFFFFF if extended else 0x7FF):
+        raise ProtocolError("bad_id", f"bad CAN id {id_text!r}")
     if not 0 <= dlc <= 8 or len(data) != dlc or len(dlc_text) > 1:
-        raise ProtocolError(f"dlc {dlc_text!r} does not match {len(data)} data bytes "
+        raise ProtocolError("bad_dlc", f"dlc {dlc_text!r} does not match {len(data)} data bytes "
                             "(classic CAN, at most 8)")
-    if any(len(b) > 2 for b in words[3:]):
-        raise ProtocolError(f"data byte out of range in {' '.join(words)[:60]!r}")
     return can_id, extended, data
 
 

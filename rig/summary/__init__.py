@@ -5,6 +5,7 @@ and its reason (``verdict``); :func:`format_summary` (``text``) writes the one s
 """
 from __future__ import annotations
 
+from rig.summary.bus_members import actuation_problems, bus_members
 from rig.summary.links import can_bus_load, link_checks, link_table, mark_unreceived
 from rig.summary.text import format_summary
 from rig.summary.verdict import rig_problems, verdict_and_reason, vve_summary
@@ -43,11 +44,13 @@ def build_summary(sup, wall_total_s: float) -> dict:
     recorder = reports.get("recorder")
     sim_s = sup.frames_run * sup.dt_s
     problems, recovery = rig_problems(sup, reports, recorder)
+    checks = link_checks(reports, links)
+    members = bus_members(sup.run_dir)
+    problems += actuation_problems(members, checks["e2e"], checks["impairment"])
     vve = getattr(sup, "vve", None)
     vve_part = vve_summary(vve, reports, world, sup.dt_s) if vve else None
     verdict, reason = verdict_and_reason(sup.scenario, world, problems, vve_part,
                                          replay=bool(vve and vve["mode"] == "replay"))
-    checks = link_checks(reports, links)
     return {
         "scenario": sup.scenario.name, "run_dir": str(sup.run_dir),
         "time_mode": "realtime" if sup.opts.realtime else "lockstep", "safety": sup.opts.safety,
@@ -60,6 +63,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "lateral": world.get("lateral", {}),
         **_timing(sup, sim_s, wall_total_s, reports),
         "can_bus": sup.can_description,
+        "can_bus_members": members,
         "deployment": _deployment(sup),
         "can_bus_load": can_bus_load(links.get("can", {}), sim_s),
         "rate_scale": sup.opts.rate_scale,

@@ -26,8 +26,10 @@ def link_table(reports: dict) -> dict:
     for msg in sorted(set(sent) | set(received)):
         s, r = sent.get(msg, 0), received.get(msg, 0)
         kind = "udp" if msg in udp_names else "gnss" if is_gnss_message(msg) else "can"
-        table.setdefault(kind, {})[msg] = {"sent": s, "received": r, "dropped": s - r,
-                                           "invalid": bad.get(msg, 0)}
+        # more received than the rig sent: frames from another node (a stranger on the bus); counted
+        # as such, so that no count goes negative
+        table.setdefault(kind, {})[msg] = {"sent": s, "received": r, "dropped": max(0, s - r),
+                                           "invalid": bad.get(msg, 0), "extra": max(0, r - s)}
     return table
 
 

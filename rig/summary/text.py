@@ -96,6 +96,15 @@ def _can_bus(s: dict) -> list[str]:
                                              if p != "canbus"))
     if s.get("can_bus"):
         lines.append(f" CAN: {s['can_bus']}")
+    members = s.get("can_bus_members")
+    if members:
+        strangers = members["strangers"]
+        lines.append(f" CAN bus members: {', '.join(members['own']) or 'none of the rig'}"
+                     + (f"; {len(strangers)} STRANGER(S)" if strangers else "; no stranger"))
+        for st in strangers[:5]:
+            ids = ", ".join(f"0x{i} x{n}" for i, n in sorted((st.get("frames_from") or {}).items()))
+            lines.append(f"   {st['name']}: sent {st.get('frames_from_total') or 0} frames{' (' + ids + ')' if ids else ''}, "
+                         f"received {st.get('frames_to') or 0}")
     load = s.get("can_bus_load")
     if load:
         lines.append(f" CAN bus load (simulated time, {load['bitrate_bps'] // 1000} kbit/s): "
@@ -116,7 +125,8 @@ def _link_rows(s: dict) -> list[str]:
             if "receiver" in c:  # nobody in the rig listens (VVE replay: the real car's actuators)
                 lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{'-':>10}{'-':>9}  (for outside the rig)")
             else:
-                lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{c['received']:>10}{c['dropped']:>9}")
+                extra = f"  (+{c['extra']} from another node)" if c.get("extra") else ""
+                lines.append(f"  {kind + ' ' + msg:<27}{c['sent']:>9}{c['received']:>10}{c['dropped']:>9}{extra}")
     for link, st in (s.get("impairment") or {}).items():
         lines.append(f"  impairment {link}: {st['spec']}: {st['submitted']} submitted, {st['dropped']} lost, "
                      f"{st['duplicated']} duplicated, {st['reordered']} held back, {st['pending_at_end']} in flight at the end")
