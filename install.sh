@@ -9,6 +9,10 @@ cd "$(dirname "$0")"
 SYSTEM_PACKAGES=(
   chromium   # headless screenshots of the report page (tests/rig/test_report.py)
   gpsd       # the field's GNSS daemon reads the rig's NMEA (tests/gnss/test_gpsd_reads_the_rig_stream.py)
+  user-mode-linux  # a Linux kernel as a process, with SocketCAN vcan0 (`rig vcan-run`): the `-m vcan` tests run
+                   # in it (tests/transport/test_socketcan_in_uml.py), as the host kernel may lack SocketCAN
+  kmod       # insmod loads that kernel's CAN modules inside it (tests/transport/test_socketcan_in_uml.py)
+  can-utils  # candump listens on vcan0 beside the rig inside that kernel (tests/transport/test_socketcan_in_uml.py)
 )
 
 missing=()

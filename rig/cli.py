@@ -390,6 +390,32 @@ def _add_run_set_parsers(sub) -> None:
     r.set_defaults(func=_cmd_report)
 
 
+def _cmd_vcan_run(args: argparse.Namespace) -> int:
+    from rig.vcan_vm import EXIT_VM_ERROR, VcanVmError, vcan_run
+    command = args.cmd[1:] if args.cmd[:1] == ["--"] else args.cmd
+    if not command:
+        print("rig vcan-run: give the command after --: rig vcan-run -- CMD ARGS...", file=sys.stderr)
+        return 2
+    try:
+        return vcan_run(command, timeout_s=args.timeout, mem=args.mem)
+    except VcanVmError as exc:
+        print(f"rig vcan-run: {exc}", file=sys.stderr)
+        return EXIT_VM_ERROR
+
+
+def _add_vcan_run_parser(sub) -> None:
+    v = sub.add_parser("vcan-run", help="run a command inside a User-Mode Linux kernel with SocketCAN vcan0 up",
+                       description="Boot Debian's user-mode-linux kernel (linux.uml) with the host's files as its "
+                                   "root, load the CAN modules, bring up vcan0 and run CMD there in this folder "
+                                   "with this environment; its output streams here. Exit code: CMD's, 124 on "
+                                   "--timeout, 125 when the kernel or its set-up failed.")
+    v.add_argument("--timeout", type=float, default=1800.0, metavar="S",
+                   help="kill the kernel after S seconds of wall time, boot included (default 1800)")
+    v.add_argument("--mem", default="3G", help="the kernel's memory (default 3G)")
+    v.add_argument("cmd", nargs=argparse.REMAINDER, metavar="-- CMD ARGS...", help="the command to run inside")
+    v.set_defaults(func=_cmd_vcan_run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rig", description="Vehicle HIL / VVE co-simulation rig")
     ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
@@ -398,6 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_set_parsers(sub)
     _add_learning_parsers(sub)
     _add_gnss_play_parser(sub)
+    _add_vcan_run_parser(sub)
     return ap
 
 

@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import queue
+import socket
 import subprocess
 import sys
 import threading
@@ -73,8 +74,31 @@ def planned_frames(node: str, count: int) -> list[tuple[int, str]]:
 
 # ---------------------------------------------------------------------------- the peer process
 
+SOCKETCAN_RCVBUF_BYTES = 8 << 20  # the kernel books twice that: some 20000 frames, 5 s of this test's traffic
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux asm-generic/socket.h; Python lacks it
+
+
+def hold_a_burst(bus: can.BusABC) -> None:
+    """Give a SocketCAN peer's socket room for seconds of traffic. The kernel drops a CAN frame that
+    arrives while the socket's receive queue is full (212992 bytes by default: about 250 frames,
+    60 ms of this test's 4000 frames/s), and a peer that waits that long for the CPU (in the one-CPU
+    UML guest of `rig vcan-run` on a busy host it does) would lose frames the bus delivered.
+    As root SO_RCVBUFFORCE passes net.core.rmem_max; otherwise SO_RCVBUF gets what that allows."""
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return
+    for option in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, SOCKETCAN_RCVBUF_BYTES)
+            return
+        except OSError:
+            continue
+
+
 def run_peer(args: argparse.Namespace) -> int:
     bus, description = open_can_bus(args.interface, channel=args.channel, port=args.port)
+    if args.interface == "socketcan":
+        hold_a_burst(bus)
     codec = VehicleCanCodec()
     received: list[tuple[int, str]] = []
     bad: list[str] = []
@@ -190,7 +214,9 @@ def start_server_process(tmp_path: Path) -> tuple[subprocess.Popen, int]:
     return proc, int(ready.read_text())
 
 
-BACKENDS = ["virtual_can_server", "socketcan_vcan0"]
+# the SocketCAN cases carry the ``vcan`` marker, so ``pytest -m vcan`` selects them (and `rig vcan-run`
+# runs them inside a UML kernel that has vcan0: tests/transport/test_socketcan_in_uml.py)
+BACKENDS = ["virtual_can_server", pytest.param("socketcan_vcan0", marks=pytest.mark.vcan)]
 
 
 @pytest.fixture(params=BACKENDS)
@@ -300,6 +326,7 @@ def test_auto_without_vcan_needs_a_port():
         open_can_bus("socketcand")
 
 
+@pytest.mark.vcan
 def test_auto_uses_socketcan_when_present():
     if not vcan_available("vcan0"):
         pytest.skip("SocketCAN vcan0 is not present in this kernel")
