@@ -1,7 +1,8 @@
 """MCAP channels: every recorded topic and its JSON Schema, derived from the wire definitions.
 
 ``/can/<Message>`` comes from the DBC, ``/udp/<Datagram>`` from transport.udp_codec; the rest are
-the processes' telemetry and events.
+the processes' telemetry and events. The ``/foxglove/*`` channels the recorder adds beside these
+carry Foxglove's own protobuf schemas (``recorder.foxglove``), not JSON.
 """
 from __future__ import annotations
 

@@ -3,10 +3,24 @@
 Records arrive over Zenoh in batches from every process (``rig/<run>/rec/<proc>``): each CAN frame
 and UDP datagram a process sent, in decoded form, plus telemetry and events. They go into MCAP
 channels with JSON Schemas that Foxglove opens, and the CAN frames also into a candump ``can.log``.
-Chunks are small (at most 4 KiB, uncompressed) and every batch closes its chunk and goes to the
-kernel at once, so a recorder killed mid-run leaves a file from which a non-seeking reader
-recovers every record of every batch it had finished (``recover_messages``); ``recorder.progress``
-holds that count, and the summary compares the two after a crash.
+Beside them the recorder writes the scene, the frames and (VVE) the GNSS fixes in Foxglove's own
+schemas (``recorder.foxglove``: protobuf, ``/foxglove/*``), built from the records it receives; a
+record it cannot convert is counted (``foxglove.unconvertible`` in its report), never a crash.
+
+Time: every record carries the simulated time of its tick. A message's ``publish_time`` is that
+simulated time (ns since the run's start); its ``log_time`` is the run's wall-clock start
+(``config.json``'s ``wall_t0_ns``, taken once by the supervisor) plus it, in ns since the Unix
+epoch, and so are the ``can.log`` timestamps: Foxglove's timeline and the field's tools (can-utils'
+``log2asc``) see the date of the run, and two lockstep runs differ by that one offset. The MCAP
+metadata record ``vve_rig.time`` holds the start.
+
+A chunk (uncompressed) is closed and handed to the kernel ``CHUNK_MAX_AGE_S`` after the previous
+one, or when it reaches ``CHUNK_BYTES``: a recorder killed mid-run leaves a file from which a
+non-seeking reader recovers every record of every closed chunk (``recover_messages``), all but
+the last half second or so; ``recorder.progress`` holds the records written up to the last close,
+and the summary compares the two after a crash. (Closing a chunk after every batch, as the rig
+once did, lost nothing at a kill, but the MCAP writer keeps an index entry per chunk in memory
+for the file's summary: 400 chunks a second, a recorder that grew by 0.6 GB an hour.)
 
 At the end the supervisor sends ``finish`` with the number of records each process says it
 published; the recorder drains until it holds all of them (or a timeout says how many are
@@ -25,85 +39,168 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import can
 from mcap.writer import CompressionType, Writer
 
 from recorder.channels import schema_for
-from recorder.recovery import PROGRESS, PROGRESS_FILE
+from recorder.recovery import PROGRESS, PROGRESS_FILE, TIME_METADATA
 from runtime.control_plane import ControlPlane, decode_records, key_source, open_session
 from runtime.run_config import RunConfig
 
 log = logging.getLogger("recorder")
 
-CHUNK_BYTES = 4 * 1024
+CHUNK_BYTES = 1024 * 1024
+CHUNK_MAX_AGE_S = 0.5    # wall time between chunk closes: what a kill -9 may lose, at most
 FINISH_TIMEOUT_S = 10.0
 
 
 class McapRecorder:
-    """Writes records into run.mcap and CAN frames into can.log; pure file I/O, no Zenoh."""
+    """Writes records into run.mcap and CAN frames into can.log; pure file I/O, no Zenoh.
 
-    def __init__(self, run_dir: Path, can_channel: str = "vcan0") -> None:
+    ``wall_t0_ns``: the run's wall-clock start (ns since the epoch); ``log_time`` = it + the
+    simulated time, ``publish_time`` = the simulated time (0 keeps both at the simulated time).
+    ``foxglove``: a :class:`recorder.foxglove.FoxgloveScene` that adds Foxglove's messages, or None."""
+
+    def __init__(self, run_dir: Path, can_channel: str = "vcan0", wall_t0_ns: int = 0, foxglove=None) -> None:
+        self.wall_t0_ns = int(wall_t0_ns)
         self._f = open(run_dir / "run.mcap", "wb")
         self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.NONE)
         self._w.start(profile="", library="vve-rig recorder")
+        self._w.add_metadata(TIME_METADATA, {
+            "wall_t0_ns": str(self.wall_t0_ns),
+            "log_time": "wall_t0_ns + simulated time, ns since the Unix epoch",
+            "publish_time": "simulated time, ns since the run's start"})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: Counter = Counter()
         self.per_topic: Counter = Counter()
         self.per_source: Counter = Counter()
         self.bad_batches = 0
-        self._candump = can.CanutilsLogWriter(run_dir / "can.log", channel=can_channel)
+        self._can_channel = can_channel
+        self._candump = open(run_dir / "can.log", "w", encoding="ascii")
         self.records_written = 0
+        self.records_in = 0
+        self.busy_s = 0.0   # wall time spent in add_batch (with the waits for a CPU on a loaded machine)
+        self.cpu_s = 0.0    # CPU time of the thread in add_batch: the recorder's own cost per record
+        self._fox = foxglove
+        self.foxglove_unconvertible: Counter = Counter()
         self._progress_fd = os.open(run_dir / PROGRESS_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         os.pwrite(self._progress_fd, PROGRESS.pack(0), 0)
         self._closed = False
+        self._last_close = time.monotonic()
+        if self._fox is not None:
+            self._derive(self._fox.start, "/foxglove/map")
+            self._w.flush()
+            self._progress()
 
     def _channel(self, topic: str) -> int:
         ch = self._channels.get(topic)
         if ch is None:
-            sname, schema = schema_for(topic)
+            if topic.startswith("/foxglove/"):
+                from recorder.foxglove import schema_of
+                sname, data = schema_of(topic)
+                encoding, msg_encoding = "protobuf", "protobuf"
+            else:
+                sname, schema = schema_for(topic)
+                data, encoding, msg_encoding = json.dumps(schema).encode(), "jsonschema", "json"
             sid = self._schemas.get(sname)
             if sid is None:
-                sid = self._w.register_schema(sname, "jsonschema", json.dumps(schema).encode())
+                sid = self._w.register_schema(sname, encoding, data)
                 self._schemas[sname] = sid
-            ch = self._w.register_channel(topic, "json", sid)
+            ch = self._w.register_channel(topic, msg_encoding, sid)
             self._channels[topic] = ch
         return ch
 
+    def _write(self, topic: str, t_ns: int, data: bytes) -> None:
+        self._w.add_message(self._channel(topic), log_time=self.wall_t0_ns + t_ns, data=data, publish_time=t_ns,
+                            sequence=self._seq[topic])
+        self._seq[topic] += 1
+        self.per_topic[topic] += 1
+        self.records_written += 1
+
+    def _unconvertible(self, topic: str, exc: Exception) -> None:
+        """A record the Foxglove converter cannot read: counted (and said once per topic), never a crash."""
+        self.foxglove_unconvertible[topic] += 1
+        if self.foxglove_unconvertible[topic] == 1:
+            log.warning("cannot convert %s for Foxglove (counted from now on): %s: %s", topic, type(exc).__name__, exc)
+
+    def _derive(self, make, topic: str) -> None:
+        """Writes the Foxglove messages ``make()`` returns; one that raises is counted under ``topic``."""
+        try:
+            derived = make()
+        except Exception as exc:  # noqa: BLE001 - whatever a bad record makes the converter raise
+            self._unconvertible(topic, exc)
+            return
+        for ftopic, ft_ns, fdata in derived:
+            self._write(ftopic, ft_ns, fdata)
+
     def add_batch(self, source: str, batch: bytes) -> None:
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             records = list(decode_records(batch))
         except (ValueError, UnicodeDecodeError) as exc:
             self.bad_batches += 1
             log.warning("dropped a malformed record batch from %s: %s", source, exc)
             return
+        fox = self._fox
         for topic, t_ns, data in records:
-            ch = self._channel(topic)
-            self._w.add_message(ch, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq[topic])
-            self._seq[topic] += 1
-            self.per_topic[topic] += 1
+            self._write(topic, t_ns, data)
             if topic.startswith("/can/"):
                 self._candump_frame(t_ns, data)
+            if fox is not None:
+                try:
+                    derived = fox.convert(topic, t_ns, data)
+                except Exception as exc:  # noqa: BLE001 - whatever a bad record makes the converter raise
+                    self._unconvertible(topic, exc)
+                    continue
+                for ftopic, ft_ns, fdata in derived:
+                    self._write(ftopic, ft_ns, fdata)
+        if fox is not None:
+            self._derive(fox.flush, "/world/actors")
         self.per_source[source] += len(records)
-        self.records_written += len(records)
-        # Each batch closes its chunk and goes to the kernel now, so a kill -9 loses nothing that
-        # was counted as written (a batch is one process's records of one tick).
-        self._w.flush()
-        self._candump.file.flush()
+        self.records_in += len(records)
+        # The chunk closes (and goes to the kernel) every CHUNK_MAX_AGE_S: what a kill -9 can lose,
+        # against one index entry in memory per chunk (see the module docstring)
+        self._candump.flush()
+        self.close_chunk_if_old()
+        self.busy_s += time.perf_counter() - t0
+        self.cpu_s += time.thread_time() - c0
+
+    def _progress(self) -> None:
         os.pwrite(self._progress_fd, PROGRESS.pack(self.records_written), 0)
 
+    def close_chunk_if_old(self) -> None:
+        """Between batches: the open chunk goes to the file once it is ``CHUNK_MAX_AGE_S`` old."""
+        now = time.monotonic()
+        if now - self._last_close >= CHUNK_MAX_AGE_S:
+            self._w.flush()
+            self._last_close = now
+            self._progress()
+
     def _candump_frame(self, t_ns: int, data: bytes) -> None:
+        """One ``candump -L`` line (python-can's CanutilsLogWriter format), its timestamp the
+        wall-clock start plus the simulated time, in whole microseconds from integers (exact)."""
         frame = json.loads(data)
-        self._candump.on_message_received(can.Message(
-            timestamp=t_ns / 1e9, arbitration_id=frame["frame_id"], is_extended_id=False,
-            data=bytes.fromhex(frame["data_hex"])))
+        sec, usec = divmod((self.wall_t0_ns + t_ns) // 1000, 1_000_000)
+        self._candump.write(f"({sec}.{usec:06d}) {self._can_channel} {int(frame['frame_id']):03X}#"
+                            f"{frame['data_hex'].upper()} R\n")
+
+    def report(self) -> dict:
+        """What the recorder tells the supervisor (the summary's ``recorder``)."""
+        fox = Counter({t: n for t, n in self.per_topic.items() if t.startswith("/foxglove/")})
+        return {"per_topic": dict(self.per_topic), "per_source": dict(self.per_source),
+                "bad_batches": self.bad_batches, "wall_t0_ns": self.wall_t0_ns,
+                "records_in": self.records_in, "records_written": self.records_written,
+                "busy_s": round(self.busy_s, 6), "cpu_s": round(self.cpu_s, 6),
+                "cpu_us_per_record_in": round(1e6 * self.cpu_s / self.records_in, 2) if self.records_in else None,
+                "foxglove": {"enabled": self._fox is not None, "written": dict(fox),
+                             "unconvertible": dict(self.foxglove_unconvertible)}}
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
             self._w.finish()
             self._f.close()
-            self._candump.stop()
+            self._candump.close()
             os.close(self._progress_fd)
 
 
@@ -120,7 +217,17 @@ def main(argv: list[str] | None = None) -> int:
     cp = ControlPlane(open_session("client", cfg.zenoh_endpoint, cfg.allow_network, cfg.zenoh_auth_file or None), cfg.run_id)
     recs = cp.subscribe_queue("rec", "*")
     cmds = cp.subscribe_queue("cmd")
-    rec = McapRecorder(Path(cfg.run_dir), cfg.can.channel)
+    wall_t0_ns = cfg.wall_t0_ns
+    if not wall_t0_ns:
+        wall_t0_ns = time.time_ns()
+        log.warning("config.json has no wall_t0_ns: the recording's wall-clock start is the recorder's own")
+    fox = None
+    try:
+        from recorder.foxglove import FoxgloveScene
+        fox = FoxgloveScene(cfg.scenario, cfg.options.get("vve"), wall_t0_ns)
+    except Exception as exc:  # the recording goes on with the rig's own channels
+        log.warning("no Foxglove channels in this recording: %s: %s", type(exc).__name__, exc)
+    rec = McapRecorder(Path(cfg.run_dir), cfg.can.channel, wall_t0_ns=wall_t0_ns, foxglove=fox)
     expected: dict[str, int] | None = None
     finish_deadline = None
     missing: dict[str, int] = {}
@@ -132,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                 key, payload = recs.get(timeout=0.05)
                 rec.add_batch(key_source(key), payload)
             except queue.Empty:
-                pass
+                rec.close_chunk_if_old()   # a pause: what came is on the disk within CHUNK_MAX_AGE_S
             while True:
                 try:
                     _k, c = cmds.get_nowait()
@@ -163,8 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         rec.close()
         if missing:
             log.error("records missing at close (process: count): %s", missing)
-        cp.put_json({"per_topic": dict(rec.per_topic), "per_source": dict(rec.per_source),
-                     "missing": missing, "bad_batches": rec.bad_batches}, "report", "recorder")
+        cp.put_json({**rec.report(), "missing": missing}, "report", "recorder")
         time.sleep(0.05)
         cp.close()
     return 0

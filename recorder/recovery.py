@@ -10,11 +10,12 @@ import struct
 from pathlib import Path
 
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message
+from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 PROGRESS_FILE = "recorder.progress"
 PROGRESS = struct.Struct("<Q")
+TIME_METADATA = "vve_rig.time"   # MCAP metadata record: {"wall_t0_ns": ...} (log_time = it + publish_time)
 
 
 def records_written(run_dir: Path) -> int | None:
@@ -43,9 +44,11 @@ def recovery_report(run_dir: Path) -> dict:
 def recover_messages(path: Path) -> tuple[list[tuple[str, int, bytes]], bool]:
     """Every message a possibly unfinished ``run.mcap`` holds, read without seeking.
 
-    Returns ([(topic, log_time_ns, data)], complete): ``complete`` is False when the file ends
-    early (a recorder that was killed), in which case everything up to the last whole chunk is
-    returned.
+    Returns ([(topic, t_ns, data)], complete), ``t_ns`` the simulated time (the message's
+    ``publish_time``; ``log_time`` is the wall-clock start plus it, and in recordings made before
+    the wall-clock start was kept both are the simulated time). ``complete`` is False when the file
+    ends early (a recorder that was killed), in which case everything up to the last whole chunk
+    is returned. The Foxglove channels' messages (``/foxglove/*``) are protobuf, all others JSON.
     """
     channels: dict[int, str] = {}
     out: list[tuple[str, int, bytes]] = []
@@ -55,7 +58,22 @@ def recover_messages(path: Path) -> tuple[list[tuple[str, int, bytes]], bool]:
                 if isinstance(rec, Channel):
                     channels[rec.id] = rec.topic
                 elif isinstance(rec, Message):
-                    out.append((channels.get(rec.channel_id, "?"), rec.log_time, rec.data))
+                    out.append((channels.get(rec.channel_id, "?"), rec.publish_time, rec.data))
         except (McapError, EOFError, ValueError, struct.error):
             return out, False
     return out, True
+
+
+def wall_t0_ns(path: Path) -> int | None:
+    """The wall-clock start of a recording (ns since the epoch; ``log_time - publish_time`` of every
+    message), from its ``vve_rig.time`` metadata record; None when it has none (an older file)."""
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                if isinstance(rec, Metadata) and rec.name == TIME_METADATA:
+                    return int(rec.metadata["wall_t0_ns"])
+                if isinstance(rec, Message):
+                    break   # the recorder writes it before any message
+        except (McapError, EOFError, ValueError, struct.error, KeyError):
+            return None
+    return None

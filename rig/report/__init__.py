@@ -14,7 +14,7 @@ The modules: ``recording`` (run.mcap, read without seeking, so a recording cut s
 """
 from .compose import main, report
 from .foxglove import (DOCS_LAYOUT, DOCS_LAYOUT_VRU_IDS, check_layout, foxglove_layout, layout_message_paths,
-                       split_message_path, write_docs_layout)
+                       layout_topics, split_message_path, write_docs_layout)
 from .html_page import key_figures, render_html
 from .read_run import (MAX_VRUS_PLOTTED, Actor, Moment, RunView, Track, VruCurves, computed_vru_curves,
                        conflict_zones, load_run)
@@ -28,6 +28,7 @@ from .vve_run import FixTrack, VveView, load_vve, vve_figures
 __all__ = ["DOCS_LAYOUT", "DOCS_LAYOUT_VRU_IDS", "MAX_VRUS_PLOTTED", "VVE_PNGS", "Actor", "FixTrack", "Moment",
            "Recording", "ReportError", "RunView", "Series", "Track", "VruCurves", "VveView", "check_layout",
            "computed_vru_curves", "conflict_zones", "foxglove_layout", "key_figures", "layout_message_paths",
+           "layout_topics",
            "load_run", "load_vve", "main", "message_path_values", "plot_distance", "plot_signals",
            "plot_time_to_zone", "plot_trajectories", "plot_vve_paths", "plot_vve_reaction", "plot_vve_yaw",
            "read_recording", "render_html", "report", "split_message_path", "vve_figures", "write_docs_layout"]

@@ -9,7 +9,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from .foxglove import DOCS_LAYOUT, check_layout, foxglove_layout, write_docs_layout
+from .foxglove import (DOCS_LAYOUT, GNSS_FIX_TOPIC, SCENE_TOPICS, VVE_FRAME_TOPIC, check_layout,
+                       foxglove_layout, write_docs_layout)
 from .html_page import key_figures, render_html
 from .read_run import RunView, load_run
 from .recording import ReportError
@@ -98,7 +99,10 @@ def report(run_dir: Path, out: Path | None = None, progress: Callable[[str], Non
         if vv is not None:
             vve_fx = vve_figures(view, vv)
             vve_pngs = _vve_figures(view, vv, out, wrote)
-        layout = foxglove_layout([c.actor_id for c in view.plotted_vrus()])
+        rec = view.recording
+        layout = foxglove_layout([c.actor_id for c in view.plotted_vrus()],
+                                 scene=all(rec.has(t) for t in SCENE_TOPICS), gnss=rec.has(GNSS_FIX_TOPIC),
+                                 enu=rec.has(VVE_FRAME_TOPIC))
         problems = check_layout(layout, view.recording)
         layout_file = out / "foxglove_layout.json"
         layout_file.write_text(json.dumps(layout, indent=2) + "\n")

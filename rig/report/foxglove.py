@@ -13,6 +13,10 @@ from .recording import (ACCELERATION, ACTORS, EGO_POSE, EVENTS, INTERVENING, SPE
 
 DOCS_LAYOUT = Path(__file__).resolve().parents[2] / "docs" / "foxglove" / "vve_rig_layout.json"
 DOCS_LAYOUT_VRU_IDS = (1,)    # FARS 145's bicyclist
+# the recorder's Foxglove channels (recorder/foxglove.py): what the 3D and Map panels show
+SCENE_TOPICS = ("/foxglove/map", "/foxglove/scene", "/foxglove/tf")
+VVE_FRAME_TOPIC = "/foxglove/tf_static"
+GNSS_FIX_TOPIC = "/foxglove/gnss_fix"
 
 
 def _plot_path(topic: str, path: str, label: str) -> dict:
@@ -40,11 +44,37 @@ def _mosaic(ids: list[str], direction: str):
             "splitPercentage": round(100.0 / len(ids), 1)}
 
 
-def foxglove_layout(vru_ids: Sequence[int]) -> dict:
-    """A Foxglove Studio layout (import it with Layouts > Import) for a run with these VRUs: plots of
-    the ego's speed, steering and acceleration, distance and time to zone per VRU, the /events
-    messages, and XY plots (map-less bird's-eye views) of the ego's and each VRU's x/y. The recording
-    has no Foxglove scene schemas, so a 3D panel would stay empty: the XY plots stand in for it."""
+def _three_d_panel(enu: bool) -> dict:
+    """The 3D panel: the recorder's scene (map, actors' footprints, distance lines) seen from above
+    and behind the ego, following the ego frame; ``enu``: also the VVE run's ``enu`` frame."""
+    topics = {t: {"visible": True} for t in SCENE_TOPICS + ((VVE_FRAME_TOPIC,) if enu else ())}
+    return {"foxglovePanelTitle": "3D: map, actors' footprints, nearest and minimum distance (follows the ego)",
+            "cameraState": {"distance": 45.0, "perspective": True, "phi": 45.0, "thetaOffset": -90.0,
+                            "target": [0, 0, 0], "targetOffset": [8.0, 0, 0], "targetOrientation": [0, 0, 0, 1],
+                            "fovy": 45.0, "near": 0.5, "far": 5000.0},
+            "followMode": "follow-pose", "followTf": "ego", "fixedFrame": "map",
+            "scene": {"enableStats": False, "transforms": {"showLabel": True, "axisSize": 1.0}},
+            "transforms": {}, "topics": topics,
+            "layers": {"grid": {"visible": True, "layerId": "foxglove.Grid", "instanceId": "grid", "label": "Grid",
+                                "frameId": "map", "size": 300, "divisions": 30, "lineWidth": 1,
+                                "color": "#ffffff20", "position": [0, 0, 0], "rotation": [0, 0, 0], "order": 1}},
+            "publish": {"type": "point"}, "imageMode": {}}
+
+
+def _map_panel() -> dict:
+    """The Map panel: the car's GNSS fixes (VVE), coloured by fix quality, the view following them."""
+    return {"foxglovePanelTitle": "map: the car's GNSS fixes (green RTK fixed, yellow float)",
+            "layer": "map", "zoomLevel": 19, "followTopic": GNSS_FIX_TOPIC, "disabledTopics": [],
+            "topicColors": {}, "customTileUrl": ""}
+
+
+def foxglove_layout(vru_ids: Sequence[int], scene: bool = True, gnss: bool = False, enu: bool = False) -> dict:
+    """A Foxglove Studio layout (import it with Layouts > Import) for a run with these VRUs: a 3D
+    panel of the recorder's scene (``scene``: a recording with the ``/foxglove/*`` scene channels;
+    ``enu``: with the VVE frame transform), a Map panel of the GNSS fixes (``gnss``: a VVE run),
+    plots of the ego's speed, steering and acceleration, distance and time to zone per VRU, the
+    /events messages, and XY plots (map-less bird's-eye views) of the ego's and each VRU's x/y,
+    which read the rig's own channels only."""
     first = lambda table: [_plot_path(src[0][0], src[0][1], label) for label, src in table]
     ego_topic, (ex, ey, _yaw, _v) = EGO_POSE[0]
     cfg = {
@@ -73,8 +103,28 @@ def foxglove_layout(vru_ids: Sequence[int]) -> dict:
     right = ["Plot!speed", "Plot!steering", "Plot!acceleration", "Plot!distance", "Plot!time_to_zone"]
     layout = {"first": _mosaic(left, "column"), "second": _mosaic(right, "column"), "direction": "row",
               "splitPercentage": 38}
+    views = []
+    if scene:
+        cfg["3D!scene"] = _three_d_panel(enu)
+        views.append("3D!scene")
+    if gnss:
+        cfg["map!gnss"] = _map_panel()
+        views.append("map!gnss")
+    if views:   # the 3D (and Map) panels on top, the plots below
+        layout = {"first": _mosaic(views, "row"), "second": layout, "direction": "column", "splitPercentage": 55}
     return {"configById": cfg, "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1.0},
             "layout": layout}
+
+
+def layout_topics(layout: dict) -> list[str]:
+    """Every topic a layout's 3D and Map panels show (the whole topic, no message path)."""
+    out = []
+    for pid, cfg in layout["configById"].items():
+        if pid.startswith("3D!"):
+            out += list(cfg.get("topics", {}))
+        if pid.startswith("map!") and cfg.get("followTopic"):
+            out.append(cfg["followTopic"])
+    return out
 
 
 def layout_message_paths(layout: dict) -> list[str]:
@@ -101,7 +151,7 @@ def split_message_path(path: str) -> tuple[str, str]:
 
 def check_layout(layout: dict, rec: Recording) -> list[str]:
     """What in the layout the recording cannot fill: missing topics, paths that select no number."""
-    problems = []
+    problems = [f"{topic}: topic is not in the recording" for topic in layout_topics(layout) if not rec.has(topic)]
     for path in layout_message_paths(layout):
         topic, rest = split_message_path(path)
         if not rec.has(topic):

@@ -21,6 +21,9 @@ def _mcap(path):
         stats = reader.get_summary().statistics
         channels = {c.id: c.topic for c in reader.get_summary().channels.values()}
         for schema, channel, message in reader.iter_messages():
+            if channel.topic.startswith("/foxglove/"):   # Foxglove's own schemas, protobuf
+                assert schema.encoding == "protobuf" and schema.name.startswith("foxglove.")
+                continue
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             per_topic[channel.topic].append(json.loads(message.data))
     counts = {channels[cid]: n for cid, n in stats.channel_message_counts.items()}

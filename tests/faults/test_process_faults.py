@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from recorder.recovery import recover_messages, records_written
 from mcap.reader import make_reader
 
 pytestmark = pytest.mark.e2e
@@ -74,7 +76,11 @@ def test_a_dead_or_stopped_process_ends_the_run_as_a_rig_error(tmp_path, rig, mo
 def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_path, rig, mode):
     out = tmp_path / f"recorder_killed_{mode}"
     p = rig.start(out, "--scenario", "fars145", *(["--realtime"] if mode == "realtime" else []))
-    rig.wait_running(p, out, min_bytes=400_000)
+    rig.wait_running(p, out)
+    deadline = time.monotonic() + 120
+    while (records_written(out) or 0) < 2000:   # a few chunks on the disk, counted
+        assert p.poll() is None and time.monotonic() < deadline, "the recording did not grow"
+        time.sleep(0.02)
     os.kill(_pid_of(out, "recorder.main"), signal.SIGKILL)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 2
@@ -83,7 +89,6 @@ def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_
     assert rig.processes_of(out) == []
     with open(out / "run.mcap", "rb") as f, pytest.raises(Exception):
         make_reader(f).get_summary().statistics  # no summary section: the file was never finished
-    from recorder.recovery import recover_messages, records_written
     recovered, complete = recover_messages(out / "run.mcap")
     assert not complete
     written = records_written(out)
@@ -93,8 +98,10 @@ def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_
     assert f"recovers {len(recovered)} of {written} records" in s["reason"]
     print(f"\n[faults] {mode}: recorder kill -9: {len(recovered)} of {written} records written "
           f"recovered ({rec['recovered_pct']} %), lost {written - len(recovered)}")
-    # only the open 4 KiB chunk is lost: at least 99 % of what was written
-    assert written > 1000 and len(recovered) >= 0.99 * written
+    # every record counted as written is recovered: the count follows each chunk onto the disk (a
+    # kill between the two leaves one chunk more than counted); the open chunk, at most the last
+    # 0.5 s of records, is what a kill loses
+    assert written >= 2000 and len(recovered) >= written
     assert {t for t, _, _ in recovered} >= {"/can/SteeringCommand", "/udp/EgoState", "/telemetry/world"}
 
 

@@ -63,11 +63,13 @@ def _check_png(path: Path, min_w: int = 800, min_h: int = 300, content: bool = T
 
 
 def _mcap_messages(path: Path) -> dict[str, list[dict]]:
-    """Per topic the decoded messages, with the seeking reader (an independent read of a finished file)."""
+    """Per topic the decoded messages, with the seeking reader (an independent read of a finished file);
+    the rig's JSON channels (the /foxglove/* ones are protobuf: tests/rig/test_foxglove_schemas.py)."""
     out: dict[str, list[dict]] = {}
     with open(path, "rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages():
-            out.setdefault(channel.topic, []).append(json.loads(message.data))
+            if channel.message_encoding == "json":
+                out.setdefault(channel.topic, []).append(json.loads(message.data))
     return out
 
 

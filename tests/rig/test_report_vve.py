@@ -48,11 +48,13 @@ def _check_png(path: Path, min_w: int = 800, min_h: int = 400) -> None:
 
 
 def _mcap_messages(path: Path) -> dict[str, list[tuple[float, dict]]]:
-    """Per topic [(log time s, message)], with the seeking reader (independent of the report's)."""
+    """Per topic [(simulated time s, message)] of the rig's JSON channels, with the seeking reader
+    (independent of the report's); the simulated time is publish_time (log_time is wall-clock time)."""
     out: dict[str, list[tuple[float, dict]]] = {}
     with open(path, "rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages():
-            out.setdefault(channel.topic, []).append((message.log_time / 1e9, json.loads(message.data)))
+            if channel.message_encoding == "json":
+                out.setdefault(channel.topic, []).append((message.publish_time / 1e9, json.loads(message.data)))
     return out
 
 

@@ -1,5 +1,6 @@
-"""A process that answers late but is busy (running on a loaded machine) is given more time; one
-that is stopped (SIGSTOP) or stuck sleeping is not."""
+"""A process that answers late but is busy (running on a loaded machine) is given more time, up to
+5 s; one that sleeps (waiting on a starved peer, or deadlocked: the two look the same) up to 2 s;
+one that is stopped (SIGSTOP) none."""
 from __future__ import annotations
 
 import signal
@@ -10,7 +11,7 @@ import types
 
 import pytest
 
-from rig.supervisor import BUSY_LIMIT_S, Supervisor
+from rig.supervisor import BUSY_LIMIT_S, WAITING_LIMIT_S, Supervisor
 
 
 def _state(p: subprocess.Popen) -> tuple[str, int]:
@@ -56,11 +57,13 @@ def _supervisor(procs):
 def test_only_the_busy_process_gets_more_time(children):
     sup = _supervisor(children)
     names = list(children)
-    Supervisor._busy(sup, names, time.monotonic())  # first look
+    assert Supervisor._busy(sup, names, time.monotonic()) >= {"sleeping"}  # first look
     seen = dict(sup._cpu_seen)
     # the busy child has used CPU since the first look (not a fixed sleep: however loaded the machine)
     _wait_until(lambda: _state(children["busy"])[1] > seen["busy"], "the busy child used no CPU")
-    assert Supervisor._busy(sup, names, time.monotonic()) == {"busy"}
+    assert Supervisor._busy(sup, names, time.monotonic()) == {"busy", "sleeping"}
     assert sup.busy_extensions == 2
+    # sleeping for longer than its limit: taken for hung; the busy one still has time
+    assert Supervisor._busy(sup, names, time.monotonic() - WAITING_LIMIT_S) == {"busy"}
     # silent for longer than the limit: nobody gets more time
     assert Supervisor._busy(sup, names, time.monotonic() - BUSY_LIMIT_S) == set()
