@@ -3,7 +3,9 @@
 Real time: absolute deadlines on CLOCK_MONOTONIC from a start instant shared by every process
 (the supervisor hands it out), so the processes' frames line up. A loop that wakes more than a
 period late has missed deadlines: the frames it skipped are counted, and simulated time stays
-with the wall clock (the plant integrates across the gap). Lateness is kept for the summary.
+with the wall clock (the plant integrates across the gap). Lateness is kept for the summary, as
+a histogram of 10 us bins (an hour at 100 Hz would otherwise be a list of 360 000 floats per
+process: the soak's memory growth), so its median and p99 are exact to 10 us and its max exact.
 Lockstep: the supervisor's ticks are the clock; nothing is ever late.
 """
 from __future__ import annotations
@@ -14,19 +16,35 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+LATENESS_BIN_NS = 10_000            # 10 us
+LATENESS_BINS = 10_000              # up to 100 ms; later (within a period, see Ratekeeper) in the last bin
+
+
 @dataclass
 class ClockStats:
     frames: int = 0
     deadline_misses: int = 0      # frames whose deadline passed before the loop was ready for them
-    lateness_s: list = field(default_factory=list)
+    lateness_hist: np.ndarray = field(default_factory=lambda: np.zeros(LATENESS_BINS, dtype=np.int64))
+    lateness_max_ns: int = 0
+
+    def add_lateness(self, late_ns: int) -> None:
+        late_ns = max(0, int(late_ns))
+        self.lateness_hist[min(late_ns // LATENESS_BIN_NS, LATENESS_BINS - 1)] += 1
+        self.lateness_max_ns = max(self.lateness_max_ns, late_ns)
+
+    def _quantile_ms(self, q: float) -> float:
+        n = int(self.lateness_hist.sum())
+        if n == 0:
+            return 0.0
+        i = int(np.searchsorted(np.cumsum(self.lateness_hist), q * n, side="left"))
+        return min((i + 0.5) * LATENESS_BIN_NS, self.lateness_max_ns) / 1e6   # the bin's middle
 
     def summary(self) -> dict:
-        lat = np.asarray(self.lateness_s) if self.lateness_s else np.zeros(1)
         return {"frames": self.frames, "deadline_misses": self.deadline_misses,
                 "deadline_miss_rate": self.deadline_misses / max(1, self.frames + self.deadline_misses),
-                "lateness_median_ms": float(np.median(lat) * 1e3),
-                "lateness_p99_ms": float(np.percentile(lat, 99) * 1e3),
-                "lateness_max_ms": float(lat.max() * 1e3)}
+                "lateness_median_ms": self._quantile_ms(0.5),
+                "lateness_p99_ms": self._quantile_ms(0.99),
+                "lateness_max_ms": self.lateness_max_ns / 1e6}
 
 
 class Ratekeeper:
@@ -58,7 +76,7 @@ class Ratekeeper:
             self.stats.deadline_misses += int(skipped)
             nxt += int(skipped)
             late_ns -= skipped * self.period_ns
-        self.stats.lateness_s.append(max(0, late_ns) / 1e9)
+        self.stats.add_lateness(late_ns)
         elapsed = nxt - self.frame
         self.frame = nxt
         self.stats.frames += 1
