@@ -17,7 +17,7 @@ metadata record ``vve_rig.time`` holds the start.
 A chunk (uncompressed) is closed and handed to the kernel ``CHUNK_MAX_AGE_S`` after the previous
 one, or when it reaches ``CHUNK_BYTES``: a recorder killed mid-run leaves a file from which a
 non-seeking reader recovers every record of every closed chunk (``recover_messages``), all but
-the last half second or so; ``recorder.progress`` holds the records written up to the last close,
+the last two seconds at most; ``recorder.progress`` holds the records written up to the last close,
 and the summary compares the two after a crash. (Closing a chunk after every batch, as the rig
 once did, lost nothing at a kill, but the MCAP writer keeps an index entry per chunk in memory
 for the file's summary: 400 chunks a second, a recorder that grew by 0.6 GB an hour.)
@@ -48,8 +48,10 @@ from runtime.run_config import RunConfig
 
 log = logging.getLogger("recorder")
 
-CHUNK_BYTES = 1024 * 1024
-CHUNK_MAX_AGE_S = 0.5    # wall time between chunk closes: what a kill -9 may lose, at most
+CHUNK_BYTES = 4 * 1024 * 1024
+# wall time between chunk closes: what a kill -9 may lose, at most, against the writer's index entry
+# per chunk kept in memory for the file's summary (1.5 KB each: 2.7 MB an hour at this age)
+CHUNK_MAX_AGE_S = 2.0
 FINISH_TIMEOUT_S = 10.0
 
 

@@ -100,7 +100,7 @@ def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_
           f"recovered ({rec['recovered_pct']} %), lost {written - len(recovered)}")
     # every record counted as written is recovered: the count follows each chunk onto the disk (a
     # kill between the two leaves one chunk more than counted); the open chunk, at most the last
-    # 0.5 s of records, is what a kill loses
+    # 2 s of records, is what a kill loses
     assert written >= 2000 and len(recovered) >= written
     assert {t for t, _, _ in recovered} >= {"/can/SteeringCommand", "/udp/EgoState", "/telemetry/world"}
 
