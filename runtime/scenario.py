@@ -173,6 +173,17 @@ class Scenario:
         return _Loader(d.get("path", "<resolved scenario>")).from_resolved(d)
 
 
+def _finite_number(value: Any) -> bool:
+    """An int or float (not a bool) that is a finite float; TOML integers may be too large for a
+    float (math.isfinite raises OverflowError on them; found by fuzzing/fuzz_decoders.py scenario)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 class _Loader:
     """Reads one file's tables with errors that name the file and the full key."""
 
@@ -202,7 +213,7 @@ class _Loader:
             return default
         value = table[key]
         if kind is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            if not _finite_number(value):
                 self.fail(full, f"expected a finite number, got {value!r}")
             return float(value)
         if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
@@ -229,7 +240,7 @@ class _Loader:
 
     def point(self, value: Any, full: str) -> tuple[float, float]:
         if (not isinstance(value, list) or len(value) != 2
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+                or not all(_finite_number(v) for v in value)):
             self.fail(full, f"expected a point [x_m, y_m], got {value!r}")
         return (float(value[0]), float(value[1]))
 
@@ -309,8 +320,7 @@ class _Loader:
             if key not in v:
                 return None
             vals = v[key]
-            if not isinstance(vals, list) or len(vals) != n or not all(
-                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals):
+            if not isinstance(vals, list) or len(vals) != n or not all(_finite_number(x) for x in vals):
                 self.fail(f"vve.{key}", f"expected a list of {n} finite numbers, got {vals!r}")
             return tuple(float(x) for x in vals)
         datum = numbers("datum", 3)
@@ -388,7 +398,8 @@ class _Loader:
             mount_x_m=self.get(s, "sensor", "mount_x_m", float, d.mount_x_m))
         if spec.fov_deg > 360:
             self.fail("sensor.fov_deg", f"must be <= 360, got {spec.fov_deg}")
-        if abs(100.0 / spec.rate_hz - round(100.0 / spec.rate_hz)) > 1e-9:
+        ratio = 100.0 / spec.rate_hz  # inf for a rate below 5.6e-307 (found by fuzzing/fuzz_decoders.py scenario)
+        if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9:
             self.fail("sensor.rate_hz", f"must divide the 100 Hz world rate (100, 50, 25, 20, 10, ...), got {spec.rate_hz}")
         return spec
 
@@ -467,10 +478,14 @@ def load_scenario(name_or_path: str) -> Scenario:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(str(path), "file", f"cannot be read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:  # TOML is UTF-8; found by fuzzing/fuzz_decoders.py scenario
+        raise ScenarioError(str(path), "file", f"is not UTF-8 text (TOML must be): {exc}") from exc
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(str(path), "file", f"is not valid TOML: {exc}") from exc
+    except RecursionError:  # tomllib recurses per nesting level; found by fuzzing/fuzz_decoders.py scenario
+        raise ScenarioError(str(path), "file", "is not usable TOML: arrays or tables nested too deeply") from None
     return _Loader(str(path)).load(doc)
 
 

@@ -329,9 +329,12 @@ def _nav_pvt_fix(raw: bytes, index: int) -> GnssFix | None:
         quality = FixQuality.DGPS
     else:
         quality = FixQuality.SINGLE
+    lat, lon = float(msg.lat), float(msg.lon)
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):  # lat/lon are int32 * 1e-7 deg on the wire
+        raise ValueError(f"NAV-PVT position out of range: {lat}, {lon}")  # -> bad_fields
     heading = float(msg.headVeh) % 360.0 if msg.headVehValid else None
     utc_date = (int(msg.year), int(msg.month), int(msg.day)) if getattr(msg, "validDate", 0) else None
-    return GnssFix(msg.iTOW / 1000.0, float(msg.lat), float(msg.lon), msg.height / 1000.0, quality,
+    return GnssFix(msg.iTOW / 1000.0, lat, lon, msg.height / 1000.0, quality,
                    msg.gSpeed / 1000.0, float(msg.headMot) % 360.0, heading, index,
                    TimeBase.GPST_TIME_OF_WEEK, utc_date=utc_date, num_sats=int(msg.numSV))
 

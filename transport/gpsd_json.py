@@ -41,16 +41,25 @@ def parse_report(line: str | bytes) -> dict:
         report = json.loads(line)
     except (ValueError, UnicodeDecodeError) as exc:
         raise GpsdError("json", f"not JSON: {exc}") from None
+    except RecursionError:  # json.loads recurses per nesting level; found by fuzzing/fuzz_decoders.py gpsd
+        raise GpsdError("json", "JSON nested too deeply for a gpsd report") from None
     if not isinstance(report, dict) or not isinstance(report.get("class"), str):
         raise GpsdError("json", "not a gpsd report (a JSON object with a 'class')")
     return report
+
+
+def _finite(v: int | float) -> bool:
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer past the float range: JSON numbers have no limit
+        return False
 
 
 def _number(report: dict, key: str, lo: float = -math.inf, hi: float = math.inf) -> float | None:
     v = report.get(key)
     if v is None:
         return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v) or not lo <= v <= hi:
         raise GpsdError("fields", f"{report.get('class')} {key}={v!r} is not a number in [{lo}, {hi}]")
     return float(v)
 
