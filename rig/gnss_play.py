@@ -16,6 +16,7 @@ from runtime.errors import RigError
 from transport import nmea
 from transport.gnss_fix import SECONDS_PER_DAY
 from transport.gnss_link import GnssSender
+from transport.gnss_trace import trace_format
 from transport.udp_link import UdpEndpoint, is_loopback
 from virtual_env.trace_segment import load_trace
 
@@ -40,11 +41,6 @@ def nmea_epochs(path: Path) -> list[tuple[float, bytes]]:
     return [(t, b"".join(l + b"\r\n" for l in lines)) for t, lines in epochs]
 
 
-def _is_nmea_log(path: Path) -> bool:
-    head = path.read_bytes()[:65536]
-    return head.count(b"$G") >= 2 and b"\xb5\x62" not in head and not path.suffix == ".pos"
-
-
 def play(trace: Path, dest: tuple[str, int], start_s: float = 0.0, duration_s: float | None = None,
          speed: float = 1.0, say=print) -> int:
     """Play ``trace`` to ``dest`` in real time; returns the epochs sent."""
@@ -53,7 +49,7 @@ def play(trace: Path, dest: tuple[str, int], start_s: float = 0.0, duration_s: f
     if not speed > 0:
         raise RigError(f"gnss-play --speed must be > 0, got {speed}")
     endpoint = UdpEndpoint(("127.0.0.1", 0), dest)
-    if _is_nmea_log(trace):
+    if trace_format(trace) == "nmea":   # the reader's own choice of format
         epochs = nmea_epochs(trace)
         send = lambda item: endpoint.send(item)  # noqa: E731
         what = "as recorded"

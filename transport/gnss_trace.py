@@ -419,17 +419,22 @@ def read_ubx(path: str | Path) -> tuple[list[GnssFix], ReadStats]:
 
 # --- dispatch ---------------------------------------------------------------------------------
 
-def read_trace(path: str | Path) -> tuple[list[GnssFix], ReadStats]:
-    """Read any supported trace: UBX if the file holds a valid UBX frame near its start (or ends
-    in .ubx), RTKLIB if it has '%' headers or ends in .pos, NMEA otherwise."""
+def trace_format(path: str | Path) -> str:
+    """"ubx" if the file holds a valid UBX frame near its start (or ends in .ubx), "pos" (RTKLIB)
+    if it has '%' headers or ends in .pos, "nmea" otherwise."""
     p = Path(path)
     head = p.read_bytes()[:65536]
     suffix = p.suffix.lower()
     if suffix == ".ubx" or _has_ubx_frame(head):
-        return read_ubx(p)
+        return "ubx"
     if suffix == ".pos" or any(line.startswith(b"%") for line in head.split(b"\n")[:50]):
-        return read_rtklib_pos(p)
-    return read_nmea_log(p)
+        return "pos"
+    return "nmea"
+
+
+def read_trace(path: str | Path) -> tuple[list[GnssFix], ReadStats]:
+    """Read any supported trace, in the format :func:`trace_format` finds."""
+    return {"ubx": read_ubx, "pos": read_rtklib_pos, "nmea": read_nmea_log}[trace_format(path)](Path(path))
 
 
 def _has_ubx_frame(data: bytes) -> bool:
