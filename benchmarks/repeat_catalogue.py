@@ -9,7 +9,7 @@ such as CI's, as the first), then checks that every repeat equals the first:
 * ``table.md`` byte for byte, and ``results.json`` apart from wall-clock columns;
 * every run's ``run.mcap``: per channel, the same messages in the same order, each with the same
   simulated time (``publish_time``) and the same data, apart from the fields that measure the
-  machine (``WALL_CLOCK_FIELDS``) and the wall-clock stamps inside Foxglove's messages (decoded
+  machine (named ``*_time_us``: the controllers' solve and update times, ``WALL_CLOCK_SUFFIX``) and the wall-clock stamps inside Foxglove's messages (decoded
   with the schema stored in the file, their ``timestamp`` fields left out); a message's
   ``log_time`` is wall-clock by design.
 
@@ -29,13 +29,17 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-WALL_CLOCK_FIELDS = {"safety_solve_time_us"}             # in /telemetry/ecu: the QP's solve time here
+# Fields that measure the machine, not the run: the ECU's telemetry names its controllers' wall-clock
+# durations *_time_us (safety_solve_time_us, safety_update_time_us, ...); a new controller that
+# follows the convention needs no entry here (report_hoclf_hocbf_qp's update time once failed CI's repeat)
+WALL_CLOCK_SUFFIX = "_time_us"
 WALL_CLOCK_COLUMNS = {"wall_s", "run_dir", "realtime_factor"}
 
 
 def _strip(obj):
     if isinstance(obj, dict):
-        return {k: _strip(v) for k, v in obj.items() if k not in WALL_CLOCK_FIELDS and k not in WALL_CLOCK_COLUMNS}
+        return {k: _strip(v) for k, v in obj.items()
+                if not k.endswith(WALL_CLOCK_SUFFIX) and k not in WALL_CLOCK_COLUMNS}
     if isinstance(obj, list):
         return [_strip(v) for v in obj]
     return obj

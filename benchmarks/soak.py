@@ -110,8 +110,10 @@ def analyse(samples: list[dict], warmup_s: float) -> dict:
         if len(after) < 2:
             out[name] = {"samples": len(pts), "verdict": "too short"}
             continue
-        base = after[0][1]
-        end = sum(y for _, y in after[-3:]) / len(after[-3:])   # the last 3 samples, against a stray spike
+        # the first and the last 3 samples, against a stray spike at either end (the recorder's RSS
+        # swings by a chunk's buffer, about 4 MB, between chunk closes and memory trims)
+        base = sum(y for _, y in after[:3]) / len(after[:3])
+        end = sum(y for _, y in after[-3:]) / len(after[-3:])
         growth = 100.0 * (end - base) / base
         out[name] = {"samples": len(pts), "rss_after_warmup_mb": round(base, 1), "rss_end_mb": round(end, 1),
                      "rss_max_mb": round(max(y for _, y in after), 1), "growth_pct": round(growth, 2),
@@ -128,6 +130,7 @@ def run_faults(summary: dict) -> dict:
     return {"verdict": summary.get("verdict"), "reason": summary.get("reason"), "lost": lost,
             "e2e": summary.get("e2e"), "deadline_misses": summary.get("deadline_misses"),
             "safe_state_frames": {n: (w or {}).get("safe_state_frames") for n, w in wd.items()},
+            "recorder_queue_peak_batches": (summary.get("recorder") or {}).get("queue_peak_batches"),
             "sim_time_s": summary.get("sim_time_s"), "realtime_factor": summary.get("realtime_factor")}
 
 
@@ -184,7 +187,8 @@ def main() -> int:
                   f"{m['slope_mb_per_h']:>7.2f} MB/h  {m['verdict']}")
     r = result["run"]
     print(f"lost: {r['lost'] or 'nothing'}; deadline misses {r['deadline_misses']}; safe-state frames "
-          f"{r['safe_state_frames']}; E2E {r['e2e']}")
+          f"{r['safe_state_frames']}; E2E {r['e2e']}; the recorder's queue peaked at "
+          f"{r['recorder_queue_peak_batches']} batches")
     ok = p.returncode in (0, 1) and all(m.get("verdict") == "PASS" for m in result["memory"].values())
     return 0 if ok else 1
 

@@ -20,7 +20,15 @@ non-seeking reader recovers every record of every closed chunk (``recover_messag
 the last two seconds at most; ``recorder.progress`` holds the records written up to the last close,
 and the summary compares the two after a crash. (Closing a chunk after every batch, as the rig
 once did, lost nothing at a kill, but the MCAP writer keeps an index entry per chunk in memory
-for the file's summary: 400 chunks a second, a recorder that grew by 0.6 GB an hour.)
+for the file's summary: 400 chunks a second, a recorder that grew by 0.6 GB an hour.) Those index
+entries now wait on disk (``recorder.chunk_index_spool``), so the recorder's memory does not grow
+with the length of the run.
+
+Memory after a backlog: on a loaded machine the recorder falls behind for a while and Zenoh's
+thread queues the batches; once they are written the allocator keeps the freed memory, and the
+recorder's RSS rose in steps through an hour's soak (110 to 134 MB). The loop hands freed memory
+back to the kernel (glibc's ``malloc_trim``) every ``TRIM_EVERY_S`` when the queue is nearly
+empty, and reports the deepest the queue got (``queue_peak_batches``).
 
 At the end the supervisor sends ``finish`` with the number of records each process says it
 published; the recorder drains until it holds all of them (or a timeout says how many are
@@ -29,6 +37,8 @@ missing), closes the file and reports its counts.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import json
 import logging
 import os
@@ -42,6 +52,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from recorder.channels import schema_for
+from recorder.chunk_index_spool import spool_chunk_indexes
 from recorder.recovery import PROGRESS, PROGRESS_FILE, TIME_METADATA
 from runtime.control_plane import ControlPlane, decode_records, key_source, open_session
 from runtime.run_config import RunConfig
@@ -49,10 +60,22 @@ from runtime.run_config import RunConfig
 log = logging.getLogger("recorder")
 
 CHUNK_BYTES = 4 * 1024 * 1024
-# wall time between chunk closes: what a kill -9 may lose, at most, against the writer's index entry
-# per chunk kept in memory for the file's summary (1.5 KB each: 2.7 MB an hour at this age)
+# wall time between chunk closes: what a kill -9 may lose, at most, against one chunk index entry
+# per close (about 0.6 KB each, spooled to disk until the summary: recorder.chunk_index_spool)
 CHUNK_MAX_AGE_S = 2.0
 FINISH_TIMEOUT_S = 10.0
+TRIM_EVERY_S = 10.0      # malloc_trim costs well under a millisecond; a backlog's memory comes back within this
+TRIM_BELOW_BATCHES = 4   # ... once the queue is this short again
+
+
+def _malloc_trim():
+    """glibc's ``malloc_trim(0)`` as a function, or None where the C library has none (musl, macOS)."""
+    try:
+        fn = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    return fn
 
 
 class McapRecorder:
@@ -67,6 +90,7 @@ class McapRecorder:
         self._f = open(run_dir / "run.mcap", "wb")
         self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.NONE)
         self._w.start(profile="", library="vve-rig recorder")
+        self._chunk_index_spool = spool_chunk_indexes(self._w, run_dir)
         self._w.add_metadata(TIME_METADATA, {
             "wall_t0_ns": str(self.wall_t0_ns),
             "log_time": "wall_t0_ns + simulated time, ns since the Unix epoch",
@@ -81,6 +105,8 @@ class McapRecorder:
         self._candump = open(run_dir / "can.log", "w", encoding="ascii")
         self.records_written = 0
         self.records_in = 0
+        self.queue_peak_batches = 0   # the deepest the receive queue got (set by the loop)
+        self.memory_trims = 0
         self.busy_s = 0.0   # wall time spent in add_batch (with the waits for a CPU on a loaded machine)
         self.cpu_s = 0.0    # CPU time of the thread in add_batch: the recorder's own cost per record
         self._fox = foxglove
@@ -192,6 +218,7 @@ class McapRecorder:
         return {"per_topic": dict(self.per_topic), "per_source": dict(self.per_source),
                 "bad_batches": self.bad_batches, "wall_t0_ns": self.wall_t0_ns,
                 "records_in": self.records_in, "records_written": self.records_written,
+                "queue_peak_batches": self.queue_peak_batches, "memory_trims": self.memory_trims,
                 "busy_s": round(self.busy_s, 6), "cpu_s": round(self.cpu_s, 6),
                 "cpu_us_per_record_in": round(1e6 * self.cpu_s / self.records_in, 2) if self.records_in else None,
                 "foxglove": {"enabled": self._fox is not None, "written": dict(fox),
@@ -202,6 +229,8 @@ class McapRecorder:
             self._closed = True
             self._w.finish()
             self._f.close()
+            if self._chunk_index_spool is not None:
+                self._chunk_index_spool.close()
             self._candump.close()
             os.close(self._progress_fd)
 
@@ -233,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     expected: dict[str, int] | None = None
     finish_deadline = None
     missing: dict[str, int] = {}
+    trim = _malloc_trim()
+    last_trim = time.monotonic()
     try:
         cp.put_json({"state": "ready", "pid": os.getpid()}, "health", "recorder")
         last_health = time.monotonic()
@@ -242,6 +273,13 @@ def main(argv: list[str] | None = None) -> int:
                 rec.add_batch(key_source(key), payload)
             except queue.Empty:
                 rec.close_chunk_if_old()   # a pause: what came is on the disk within CHUNK_MAX_AGE_S
+            depth = recs.qsize()
+            if depth > rec.queue_peak_batches:
+                rec.queue_peak_batches = depth
+            if trim is not None and depth < TRIM_BELOW_BATCHES and time.monotonic() - last_trim >= TRIM_EVERY_S:
+                trim(0)   # what a drained backlog freed goes back to the kernel (see the module docstring)
+                rec.memory_trims += 1
+                last_trim = time.monotonic()
             while True:
                 try:
                     _k, c = cmds.get_nowait()
