@@ -157,7 +157,7 @@ class Supervisor:
         self.can_description: str | None = None
         self._heard: dict[str, float] = {}   # real time: when each process was last heard of
         self._failed: set[str] = set()
-        self._cpu_seen: dict[str, int] = {}
+        self._cpu_seen: dict[str, tuple[int, int]] = {}  # (main thread, whole process) CPU ticks
         self.busy_extensions = 0  # times a silent process was found busy and given more time
         self.error_detected_ns: int | None = None  # CLOCK_MONOTONIC when the rig error was noticed       # processes that died or hung; nothing more is awaited from them
 
@@ -263,32 +263,42 @@ class Supervisor:
         host = self.deployment.supervisor.address
         return f"[{host}]" if ":" in host else host
 
-    def _main_thread(self, name: str) -> tuple[str, int] | None:
-        """(state, user + system CPU ticks) of a process's main thread, from /proc."""
+    def _main_thread(self, name: str) -> tuple[str, int, int] | None:
+        """(state, user + system CPU ticks) of a process's main thread, and the CPU ticks of the
+        whole process (all its threads: Zenoh's and the transports' too), from /proc."""
         try:
             pid = self.procs[name].pid
             f = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            return f[0], int(f[11]) + int(f[12])
+            g = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return f[0], int(f[11]) + int(f[12]), int(g[11]) + int(g[12])
         except (OSError, IndexError, KeyError, ValueError):
             return None
 
-    def _busy(self, names, silent_since: float) -> set[str]:
+    def _busy(self, names, silent_since: float | dict[str, float]) -> set[str]:
         """Those of ``names`` whose main thread is running or waiting for a CPU (state R or D), or
         has used CPU since the last look and is not stopped, while they have been silent for less
-        than ``BUSY_LIMIT_S``; or sleeps (state S), silent for less than ``WAITING_LIMIT_S``: slow
-        (a loaded machine), not stopped or stuck waiting."""
+        than ``BUSY_LIMIT_S``; or sleeps (state S), silent for less than ``WAITING_LIMIT_S``, or
+        less than ``BUSY_LIMIT_S`` while its other threads use CPU (a main thread blocked in a
+        Zenoh publish while Zenoh's own threads push the data out to a starved peer): slow (a
+        loaded machine), not stopped or stuck waiting. A deadlocked process uses no CPU at all.
+        ``silent_since``: when each went silent (a mapping), or one time for all of them."""
         busy = set()
-        silent_s = time.monotonic() - silent_since
-        if silent_s >= BUSY_LIMIT_S:
-            return busy
         for n in names:
+            since = silent_since[n] if isinstance(silent_since, dict) else silent_since
+            silent_s = time.monotonic() - since  # each its own: another's long silence is not this one's
+            if silent_s >= BUSY_LIMIT_S:
+                continue
             now = self._main_thread(n)
             last = self._cpu_seen.get(n)
-            if now is not None and (now[0] in "RD" or (now[0] not in "Tt" and last is not None and now[1] > last)
+            if now is not None and (now[0] in "RD" or (now[0] not in "Tt" and last is not None
+                                                        and (now[1] > last[0] or now[2] > last[1]))
                                     or (now[0] == "S" and silent_s < WAITING_LIMIT_S)):
                 busy.add(n)
-            if now is not None:
-                self._cpu_seen[n] = now[1]
+            if now is not None and last is None:
+                # CPU is counted from the first look of this silence, not the previous look: the
+                # counters tick every 10 ms, and a starved process may not earn a tick between two
+                # looks 20 ms apart while it still makes progress over the silence
+                self._cpu_seen[n] = (now[1], now[2])
         if busy:
             self.busy_extensions += 1
         return busy
@@ -398,7 +408,7 @@ class Supervisor:
                         for n in pending:
                             seen = self._main_thread(n)
                             if seen is not None:
-                                self._cpu_seen[n] = seen[1]
+                                self._cpu_seen[n] = (seen[1], seen[2])
                     if time.monotonic() > deadline and pending <= self._busy(pending, t_tick):
                         deadline = time.monotonic() + HANG_TIMEOUT_S  # all still working: wait on
                     if time.monotonic() > deadline:
@@ -456,12 +466,15 @@ class Supervisor:
             self._drain_health()
             self._check_alive()
             silent = [n for n, t in self._heard.items() if time.monotonic() - t > HANG_TIMEOUT_S]
+            for n in set(self._cpu_seen) - set(silent):
+                del self._cpu_seen[n]  # heard again: its next silence is judged from its own start
             if silent:
-                busy = self._busy(silent, min(self._heard[n] for n in silent))
+                busy = self._busy(silent, {n: self._heard[n] for n in silent})
                 silent = [n for n in silent if n not in busy]
             if silent:
                 self._failed |= set(silent)
-                raise RigTimeoutError(f"process {', '.join(silent)} sent no heartbeat for {HANG_TIMEOUT_S:g} s: "
+                quiet_s = time.monotonic() - min(self._heard[n] for n in silent)
+                raise RigTimeoutError(f"process {', '.join(silent)} sent no heartbeat for {quiet_s:.1f} s: "
                                       f"{self._hang_reason(silent)}")
             t_s = max(0.0, (time.monotonic_ns() - t0_ns) / 1e9)
             if time.monotonic() - last_print > 0.2:

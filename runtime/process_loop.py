@@ -245,6 +245,7 @@ class RigProcess:
     def _run_realtime(self, t0_ns: int) -> None:
         rk = Ratekeeper(1.0 / self.dt_s, t0_ns)
         self.clock_stats = rk.stats
+        last_health_frame = -1
         while not self.stop_requested:
             if self._poll_cmd() in ("stop", "halt"):
                 return
@@ -255,7 +256,11 @@ class RigProcess:
             status = self.step(frame, frame * self.dt_s, elapsed)
             self._pump(frame)
             self._flush_records()
-            if frame % 10 == 0 or status.get("done"):
+            # every 10 frames' worth of time: a late process skips frames, and one that runs at half
+            # speed on odd frames would never land on a multiple of 10 (the soak's "world sent no
+            # heartbeat for 5.0 s, state R" at load 12)
+            if frame // 10 != last_health_frame // 10 or status.get("done"):
+                last_health_frame = frame
                 self._health("running", k=frame, status=status)
                 if not self._supervisor_alive():
                     return
