@@ -8,11 +8,14 @@ radians, yaw is measured counter-clockwise from the map's +x axis (ENU: x east, 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import TYPE_CHECKING, Protocol, Sequence
 
 import numpy as np
 
 from transport.udp_codec import ObjectRecord
+
+if TYPE_CHECKING:
+    from ecu.braking_profile import StopProfile
 
 
 @dataclass(frozen=True)
@@ -91,11 +94,26 @@ class Route:
 @dataclass(frozen=True)
 class Decision:
     """The high level's choice (5 Hz): which lateral offset of the route to follow, how fast, and
-    whether to brake to a stop. The low level (lateral, longitudinal, safety) carries it out."""
+    whether to brake to a stop. The low level (lateral, longitudinal, safety) carries it out.
+
+    A stop is a target speed of 0 for the longitudinal slot, unless the decision gives a
+    ``stop_profile`` (``ecu.braking_profile.StopProfile``, a desired braking profile to a stop
+    point): then the target follows that profile, frame by frame (:meth:`speed_reference`)."""
 
     target_speed_mps: float
     lane_offset_m: float = 0.0   # left of the route positive (one lane = the lane width)
     stop: bool = False
+    stop_profile: "StopProfile | None" = None   # only with stop
+
+    def speed_reference(self, ego: EgoState) -> tuple[float, float | None]:
+        """What the longitudinal slot tracks this frame: ``(target_speed_mps, target_accel_mps2)``.
+        Go: the target speed, no reference acceleration; stop: 0, none; stop with a profile: the
+        profile's speed and deceleration at the ego's position."""
+        if not self.stop:
+            return self.target_speed_mps, None
+        if self.stop_profile is None:
+            return 0.0, None
+        return self.stop_profile.reference(ego.x_m, ego.y_m)
 
 
 def offset_route(route: Route, offset_m: float) -> Route:
@@ -122,11 +140,18 @@ class LateralController(Protocol):
 
 
 class LongitudinalController(Protocol):
+    """``target_accel_mps2``: the reference's acceleration when the target follows a profile
+    (``Decision.speed_reference``), None for a set speed."""
+
     def reset(self) -> None: ...
-    def update(self, ego: EgoState, target_speed_mps: float, dt_s: float) -> tuple[float, dict]: ...  # accel_mps2
+    def update(self, ego: EgoState, target_speed_mps: float, dt_s: float,
+               target_accel_mps2: float | None = None) -> tuple[float, dict]: ...  # accel_mps2
 
 
 class SafetyFilter(Protocol):
+    """``route`` is the route the lateral slot followed this tick (after the decision's lane
+    offset), for a safety controller that tracks it itself; filters that do not need it ignore it."""
+
     def reset(self) -> None: ...
-    def update(self, ego: EgoState, nominal: MotionCommand,
-               objects: Sequence[TrackedObject]) -> tuple[MotionCommand, dict]: ...
+    def update(self, ego: EgoState, nominal: MotionCommand, objects: Sequence[TrackedObject],
+               route: Route | None = None) -> tuple[MotionCommand, dict]: ...

@@ -2,8 +2,9 @@
 
 Each frame: build the ego state from the plant's CAN frames, send it to the world (UDP), take the
 world's latest object list, and run the controller slots: every 20th frame (5 Hz) the decision
-slot picks the lane offset and target speed; then lateral (route following) and
-longitudinal (speed) give the nominal command, the safety slot filters it against the objects,
+slot picks the lane offset and target speed (or a stop: a target of 0, or the decision's desired
+braking profile, ``Decision.speed_reference``, evaluated every frame); then lateral (route
+following) and longitudinal (speed) give the nominal command, the safety slot filters it against the objects,
 and the result goes to the plant as steering and drive/brake torque frames. The slots are filled
 by name from the scenario (``[ecu]``) through the controller registry, so new controllers plug in
 without touching this loop. A non-finite command is replaced by a safe one (brake, wheel held) and
@@ -130,11 +131,12 @@ class EcuProcess(RigProcess):
         if route is None:
             route = self._routes[d.lane_offset_m] = offset_route(self.route, d.lane_offset_m)
         steer_nom, dbg_lat = self.lateral.update(ego, route)
-        accel_nom, dbg_lon = self.longitudinal.update(ego, 0.0 if d.stop else d.target_speed_mps, self.dt_s)
+        target_mps, target_accel = d.speed_reference(ego)   # a stop: 0, or the decision's braking profile
+        accel_nom, dbg_lon = self.longitudinal.update(ego, target_mps, self.dt_s, target_accel_mps2=target_accel)
         nominal = MotionCommand(accel_nom, steer_nom)
         if self.crosswalk_guard is not None:
             objects = self.crosswalk_guard.augment(ego, objects)
-        cmd, dbg_safe = self.safety.update(ego, nominal, objects)
+        cmd, dbg_safe = self.safety.update(ego, nominal, objects, route=route)
         if not (math.isfinite(cmd.accel_mps2) and math.isfinite(cmd.steer_rad)):
             log.error("non-finite command %s at t=%.2f s; sending a safe brake instead", cmd, t_s)
             self.findings["nonfinite_commands"] += 1
@@ -177,6 +179,9 @@ class EcuProcess(RigProcess):
         tele = {"accel_nominal_mps2": accel_nom, "steer_nominal_rad": steer_nom, "accel_cmd_mps2": cmd.accel_mps2,
                 "steer_cmd_rad": cmd.steer_rad, "drive_torque_cmd_Nm": drive, "brake_torque_cmd_Nm": brake,
                 "objects": len(objects), "speed_mps": ego.speed_mps, "safe_state": self.watchdog.safe}
+        if d.stop and d.stop_profile is not None:   # the desired braking profile, every frame it is followed
+            tele.update({"stop_profile_speed_mps": target_mps, "stop_profile_accel_mps2": target_accel,
+                         "stop_profile_distance_m": d.stop_profile.distance_m(ego.x_m, ego.y_m)})
         for prefix, dbg in (("decision_", self.dbg_decision), ("lat_", dbg_lat), ("lon_", dbg_lon),
                             ("safety_", dbg_safe)):
             tele.update({prefix + k: v for k, v in dbg.items()})

@@ -135,6 +135,7 @@ static int check_parameters(Instance *inst) {
         else if (check == VST_CHECK_POSITIVE && !(value > 0.0)) problem = "must be > 0";
         else if (check == VST_CHECK_NON_NEGATIVE && !(value >= 0.0)) problem = "must be >= 0";
         else if (check == VST_CHECK_FRACTION && !(value >= 0.0 && value <= 1.0)) problem = "must be in [0, 1]";
+        else if (check == VST_CHECK_MODEL_CHOICE && !(value == 0.0 || value == 1.0)) problem = "must be 0 or 1";
         if (problem) {
             LOG_ERROR(inst, "parameter %s = %g %s", VST_NAMES[VST_VR_Q + i], value, problem);
             return 0;

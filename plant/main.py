@@ -16,7 +16,7 @@ from pathlib import Path
 
 from plant.fmu_vehicle import VehicleFmu
 from plant.rtk_receiver import RtkNoiseModel, RtkReceiver
-from plant.vehicle_params import VehicleParams
+from plant.vehicle_params import TYRE_WHEEL_MODELS, VehicleParams
 from runtime.angles import wrap_angle
 from runtime.process_loop import RigProcess, process_main
 from runtime.watchdog import InputWatchdog
@@ -44,8 +44,9 @@ class PlantProcess(RigProcess):
                                    repeat=self.rate_scale)
         self.readers = [self.can]
         start = sc.ego.start
+        params = VehicleParams(tyre_wheel_model=TYRE_WHEEL_MODELS[sc.plant.tyre_wheel_model])
         self.fmu = VehicleFmu(Path(cfg.fmu_path), dt_s=cfg.dt_s, x0_m=start.x_m, y0_m=start.y_m,
-                              yaw0_rad=start.yaw_rad, vx0_mps=sc.ego.start_speed_mps)
+                              yaw0_rad=start.yaw_rad, vx0_mps=sc.ego.start_speed_mps, params=params)
         self.out = self.fmu.outputs
         self.cmd = {"steer": 0.0, "drive": 0.0, "brake": 0.0}
         self.commands_applied = 0

@@ -20,6 +20,10 @@ from dataclasses import dataclass, field
 
 # Value checks, shared with the FMU (which rejects bad parameters at fmi2ExitInitializationMode).
 POSITIVE, NON_NEGATIVE, FRACTION = "positive", "non_negative", "fraction"
+MODEL_CHOICE = "model_choice"  # 0 or 1: which of two model variants (see tyre_wheel_model)
+
+# tyre_wheel_model's values: the rig's tyre and wheel (default), or the report's eqs. 5.4-5.6
+TYRE_WHEEL_MODELS: dict[str, float] = {"rig": 0.0, "report": 1.0}
 
 
 def _p(default: float, unit: str, description: str, check: str = POSITIVE) -> float:
@@ -70,6 +74,14 @@ class VehicleParams:
     # wheel eigenvalue at about -R^2 C_x / (I_w v_reg) = -8.3e3 1/s.
     slip_regularisation_speed_mps: float = _p(1.0, "m/s", "speed below which slip denominators are held (smooth max)")
 
+    # --- model variant (docs/vehicle_model.md, "The report's tyre and wheel model") --------------
+    # 0: the rig's regularised Dugoff (driving-positive slip, (1 + s), mu falling with sliding
+    # speed) on wheels that integrate omega; 1: the report's Modified Dugoff (eq. 5.4: (1 - s),
+    # g_x and g_y) on its Delta-omega wheel model (eqs. 5.5-5.6). Last field, so p's layout
+    # before it is unchanged.
+    tyre_wheel_model: float = _p(0.0, "", "tyre and wheel model: 0 = the rig's (default), 1 = the report's eqs. 5.4-5.6",
+                                 MODEL_CHOICE)
+
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
@@ -87,6 +99,9 @@ class VehicleParams:
                 raise ValueError(f"VehicleParams.{f.name} must be >= 0, got {value}")
             if check == POSITIVE and value <= 0.0:
                 raise ValueError(f"VehicleParams.{f.name} must be > 0, got {value}")
+            if check == MODEL_CHOICE and value not in (0.0, 1.0):
+                raise ValueError(f"VehicleParams.{f.name} must be 0 or 1 ({', '.join(f'{v:g} = {k}' for k, v in TYRE_WHEEL_MODELS.items())}), "
+                                 f"got {value}")
 
     # --- derived quantities -------------------------------------------------------------------
     @property
@@ -146,7 +161,7 @@ class VehicleParams:
 
     @classmethod
     def checks(cls) -> dict[str, str]:
-        """Value check per field: POSITIVE, NON_NEGATIVE or FRACTION."""
+        """Value check per field: POSITIVE, NON_NEGATIVE, FRACTION or MODEL_CHOICE."""
         return {f.name: f.metadata["check"] for f in dataclasses.fields(cls)}
 
     @classmethod

@@ -173,6 +173,12 @@ def _cmd_catalogue(args: argparse.Namespace) -> int:
         return 2
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from rig.reproduce import ReproduceOptions, reproduce
+    return reproduce(ReproduceOptions(out=args.out, figures=args.figures, fast=args.fast, retrain=args.retrain,
+                                      jobs=args.jobs, replace=args.replace, progress=not args.quiet))
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from rig.report import ReportError, report
     try:
@@ -382,6 +388,21 @@ def _add_run_set_parsers(sub) -> None:
     c.add_argument("--replace", action="store_true", help="--out holds an earlier catalogue: remove it first")
     c.add_argument("--quiet", action="store_true", help="no progress line")
     c.set_defaults(func=_cmd_catalogue)
+    rp = sub.add_parser("reproduce", help="the seed report's figures: run what makes each, draw it, check it, "
+                                          "one table")
+    rp.add_argument("figures", nargs="*", metavar="FIGURE",
+                    help="figure ids, e.g. 4.16 5.17 (default: every one; 4.3.2 = the computation times)")
+    rp.add_argument("--out", type=Path, required=True, help="folder for the table, the figures and the runs")
+    rp.add_argument("--fast", action="store_true",
+                    help="only the quick rows (artefacts, in-process runs, one short lockstep run); the rest "
+                         "listed as not run")
+    rp.add_argument("--retrain", action="store_true",
+                    help="train the agents of figs. 4.11 and 4.22 with the report's schedule (long) instead of "
+                         "reading the shipped artefacts")
+    rp.add_argument("--jobs", type=int, default=0, help="rig processes sets at a time (default: the number of cores)")
+    rp.add_argument("--replace", action="store_true", help="--out holds an earlier reproduction: remove it first")
+    rp.add_argument("--quiet", action="store_true", help="no progress lines")
+    rp.set_defaults(func=_cmd_reproduce)
     r = sub.add_parser("report", help="plots, an HTML page and a Foxglove layout of a run, from its run.mcap")
     r.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run's folder (the one that holds run.mcap)")
     r.add_argument("--out", type=Path, default=None,

@@ -134,6 +134,19 @@ class EcuSpec:
     params: dict = field(default_factory=dict)  # slot -> {param: value}
 
 
+# the plant's tyre and wheel models by name (plant.vehicle_params.TYRE_WHEEL_MODELS gives their
+# parameter values; the plant is above this layer, so the names are listed here too)
+TYRE_WHEEL_MODEL_NAMES: tuple[str, ...] = ("rig", "report")
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """``[plant]``: which vehicle model the plant's FMU runs."""
+    # "rig" (default) or "report": the report's Modified Dugoff tyre and Delta-omega wheel model
+    # (eqs. 5.4-5.6; plant.vehicle_params.TYRE_WHEEL_MODELS, docs/vehicle_model.md)
+    tyre_wheel_model: str = "rig"
+
+
 @dataclass(frozen=True)
 class VveSpec:
     """``[vve]``: how a VVE run of this scenario places the real car (every key optional; the
@@ -162,6 +175,7 @@ class Scenario:
     pass_criteria: PassCriteria
     ecu: EcuSpec
     vve: VveSpec = field(default_factory=VveSpec)
+    plant: PlantSpec = field(default_factory=PlantSpec)
     catalogue: bool = False  # one of the scenarios `rig catalogue` runs with the safety layer off and on
 
     def to_dict(self) -> dict:
@@ -257,7 +271,7 @@ class _Loader:
 
     # --- the file's tables -------------------------------------------------------------------
     def load(self, doc: dict) -> Scenario:
-        self.check_keys(doc, "", {"scenario", "map", "ego", "actors", "sensor", "end", "pass", "ecu", "vve"})
+        self.check_keys(doc, "", {"scenario", "map", "ego", "actors", "sensor", "end", "pass", "ecu", "vve", "plant"})
         head = self.get(doc, "", "scenario", dict)
         self.check_keys(head, "scenario", {"name", "title", "description", "seed", "catalogue"})
         m = self.get(doc, "", "map", dict)
@@ -309,8 +323,16 @@ class _Loader:
             pass_criteria=self.pass_criteria(self.get(doc, "", "pass", dict, {})),
             ecu=self.ecu(self.get(doc, "", "ecu", dict, {})),
             vve=self.vve(self.get(doc, "", "vve", dict, {})),
+            plant=self.plant(self.get(doc, "", "plant", dict, {})),
             catalogue=self.get(head, "scenario", "catalogue", bool, False),
         )
+
+    def plant(self, t: dict) -> PlantSpec:
+        self.check_keys(t, "plant", {"tyre_wheel_model"})
+        model = self.get(t, "plant", "tyre_wheel_model", str, PlantSpec.tyre_wheel_model)
+        if model not in TYRE_WHEEL_MODEL_NAMES:
+            self.fail("plant.tyre_wheel_model", f"expected one of {', '.join(TYRE_WHEEL_MODEL_NAMES)}, got {model!r}")
+        return PlantSpec(model)
 
     def vve(self, v: dict) -> VveSpec:
         self.check_keys(v, "vve", {"datum", "rotation_deg", "offset_m", "lever_arm_m", "min_quality",
@@ -457,6 +479,7 @@ class _Loader:
             sensor=SensorSpec(**d["sensor"]), end=EndSpec(**d["end"]),
             pass_criteria=PassCriteria(**d["pass_criteria"]), ecu=EcuSpec(**d["ecu"]),
             vve=VveSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("vve", {}).items()}),
+            plant=PlantSpec(**d.get("plant", {})),
             catalogue=d.get("catalogue", False))
 
 

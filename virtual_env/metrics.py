@@ -22,6 +22,17 @@ VRU's path crosses the ego's route. Definitions (docs/world_metrics.md gives the
 * VRU zone entry: a tick whose VRU TTZ is 0 after a tick whose VRU TTZ was not 0 (a VRU that starts
   inside the zone has not entered it). ``ego_ttz_at_vru_entry_s`` is the ego's TTZ at the first
   entry tick (None if the ego was not approaching then).
+* TTZ class of a tick (:func:`ttz_class`), the urgency classes of the seed report's TTZ plots
+  (sec. 5.3.1-5.3.2, figs. 5.13 and 5.15: "red circles indicate both pedestrian and vehicle's TTZ
+  times less than 2 seconds (very urgent), orange ... less than 4 seconds, blue ... less than 6
+  seconds"): ``"red"`` when both TTZ_ego and TTZ_vru are < TTZ_RED_S (2 s), else ``"orange"`` when
+  both are < TTZ_ORANGE_S (4 s), else ``"blue"`` when both are < TTZ_BLUE_S (6 s), else ``"none"``.
+  The bounds are strict ("less than"): exactly 2 s is orange, exactly 6 s is none. A TTZ of 0 (in
+  the zone) is below every bound; inf (stopped, heading past the zone, or no zone) is above them, so
+  a tick with either road user stopped is ``"none"``. The classes are on the two TTZ values, not on
+  their gap: both can be 1 s (red) with a gap of 0 or both 5 s (blue) with a gap of 0.
+  ``ttz_class_ticks`` in the summary counts the ticks of each class ({"red": n, "orange": n,
+  "blue": n, "none": n}, summing to ``ticks``).
 
 :meth:`VruMetrics.summary` and :meth:`VruMetrics.tick_record` return JSON-safe dicts: inf and NaN
 become None. :class:`RunMetrics` keeps one :class:`VruMetrics` per VRU and applies the pass rule of
@@ -45,7 +56,14 @@ from virtual_env.geometry import (
     time_to_reach_disc_s,
 )
 
-__all__ = ["DiscZone", "PolygonZone", "ConflictZone", "time_to_zone_s", "VruMetrics", "RunMetrics"]
+__all__ = ["DiscZone", "PolygonZone", "ConflictZone", "time_to_zone_s", "TTZ_RED_S", "TTZ_ORANGE_S", "TTZ_BLUE_S",
+           "TTZ_CLASSES", "ttz_class", "VruMetrics", "RunMetrics"]
+
+# The seed report's TTZ classes (sec. 5.3.1, fig. 5.13): both TTZ below the bound, strictly.
+TTZ_RED_S = 2.0     # "very urgent"
+TTZ_ORANGE_S = 4.0
+TTZ_BLUE_S = 6.0
+TTZ_CLASSES = ("red", "orange", "blue", "none")  # most urgent first; "none": not both below TTZ_BLUE_S
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,6 +117,24 @@ def time_to_zone_s(zone: ConflictZone, f: Footprint, v_xy, stopped_speed_mps: fl
     return zone._first_contact_s(f, vx, vy, math.inf)
 
 
+def ttz_class(ttz_ego_s: float | None, ttz_vru_s: float | None) -> str:
+    """The report's urgency class of a tick (module docstring): "red" if both TTZ are < TTZ_RED_S,
+    else "orange" if both are < TTZ_ORANGE_S, else "blue" if both are < TTZ_BLUE_S, else "none".
+    None or NaN (an undefined TTZ, as JSON records carry inf) counts as inf."""
+    worst = -math.inf
+    for ttz in (ttz_ego_s, ttz_vru_s):
+        if ttz is None or ttz != ttz:
+            return "none"
+        worst = max(worst, float(ttz))
+    if worst < TTZ_RED_S:
+        return "red"
+    if worst < TTZ_ORANGE_S:
+        return "orange"
+    if worst < TTZ_BLUE_S:
+        return "blue"
+    return "none"
+
+
 def _json(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
@@ -138,6 +174,7 @@ class VruMetrics:
         self.min_ttz_gap_s = math.inf
         self.min_ttz_gap_t_s: float | None = None
         self.zone_entries: list[tuple[float, float]] = []   # (t_s, ego TTZ at that tick)
+        self.ttz_class_ticks = dict.fromkeys(TTZ_CLASSES, 0)
         self._last: dict = self._record(None, math.nan, None, math.inf, math.inf, math.inf, math.inf, None)
 
     def _record(self, t_s, distance_m, contact, ttc_s, ttz_ego_s, ttz_vru_s, gap_s, vru_in_zone) -> dict:
@@ -194,6 +231,7 @@ class VruMetrics:
             if vru_in_zone and self._prev_vru_in_zone is False:
                 self.zone_entries.append((t_s, ttz_ego))
             self._prev_vru_in_zone = vru_in_zone
+        self.ttz_class_ticks[ttz_class(ttz_ego, ttz_vru)] += 1
 
         self.ticks += 1
         self._prev = (t_s, ego, vru)
@@ -225,6 +263,7 @@ class VruMetrics:
             "vru_zone_entry_t_s": first[0], "ego_ttz_at_vru_entry_s": _json(first[1]),
             "vru_zone_entries": [{"t_s": t, "ego_ttz_s": _json(e)} for t, e in self.zone_entries],
             "pass_min_distance_m": self.pass_min_distance_m, "passed": self.passed,
+            "ttz_class_ticks": dict(self.ttz_class_ticks),
         }
 
 

@@ -6,8 +6,9 @@ The ECU loop holds one controller per slot and never names a controller class it
 slot           ``update`` signature (``ecu.interfaces``)        output
 =============  ===============================================  ==============================
 lateral        ``update(ego, route)``                           ``steer_rad`` (float)
-longitudinal   ``update(ego, target_speed_mps, dt_s)``          ``accel_mps2`` (float)
-safety         ``update(ego, nominal, objects)``                ``MotionCommand``
+longitudinal   ``update(ego, target_speed_mps, dt_s,``          ``accel_mps2`` (float)
+               ``target_accel_mps2=None)``
+safety         ``update(ego, nominal, objects, route=None)``    ``MotionCommand``
 decision       ``update(ego, objects, route)`` at 5 Hz          ``Decision``
 =============  ===============================================  ==============================
 
@@ -44,6 +45,7 @@ REGISTRY: dict[str, dict[str, str]] = {
     "safety": {
         "hocbf_qp": "ecu.controllers.hocbf_filter:HocbfSafetyFilter",
         "hoclf_hocbf_qp": "ecu.controllers.hoclf_hocbf_qp:HoclfHocbfQp",
+        "report_hoclf_hocbf_qp": "ecu.controllers.report_hoclf_hocbf_qp:ReportHoclfHocbfQp",
         "none": "ecu.controllers.hocbf_filter:PassThroughSafetyFilter",
     },
 }

@@ -1,12 +1,14 @@
-r"""CLF-CBF-QP path following for the unicycle with elliptical barriers (seed ch. 4, eq. 4.18-4.26).
+r"""CLF-CBF-QP path following for the unicycle with elliptical barriers (report ch. 4, eqs. 4.1-4.3, 4.18-4.26).
 
 Not registered in ``ecu.controllers.REGISTRY``: its plant is the unicycle, not the rig's
-single-track model. The seed's text was not available; the formulation below is reconstructed
-from the equation list of the design (unicycle, path-parameter dynamics, CLF with slack,
-ellipse-to-ellipse barriers minimised over the boundary angle, OSQP) and the standard CLF-CBF-QP
-of Ames et al.; where this docstring says "seed" it means that reconstruction.
+single-track model. It was written before the report's text was at hand, from the equation list of
+the design (unicycle, path-parameter dynamics, CLF with slack, ellipse-to-ellipse barriers
+minimised over the boundary angle, OSQP) and the standard CLF-CBF-QP of Ames et al.; where this
+docstring says "seed" it means that reconstruction. Against the report (sec. 4.2.2.3) it differs
+in its path, its path-speed law (the report's eq. 4.20 is gamma' = gamma_d + g(e)), its cost and
+where saturation happens: docs/report_fidelity.md lists each.
 
-Model (first order, eq. 4.18-4.20). State x = [p_x, p_y, theta, s] [m, m, rad, m], input
+Model (first order; the report's unicycle is eqs. 4.1-4.3, its path parameter eq. 4.20). State x = [p_x, p_y, theta, s] [m, m, rad, m], input
 u = [v, w, v_s] [m/s, rad/s, m/s]:
 
     p_x' = v cos(theta),   p_y' = v sin(theta),   theta' = w,   s' = v_s
@@ -52,7 +54,7 @@ is the partial gradient of f_j with phi held at phi*: with d = P(phi*) - c_j and
     dh/dp = 2 M_j d,   dh/dtheta = 2 d' M_j J (P(phi*) - p),
     dh/dt = -2 d' M_j v_j + d' M_j' d,    M_j' = w_j (J M_j - M_j J)
 
-(obstacle velocity v_j, yaw rate w_j, both known and constant over a step). CBF row (eq. 4.26,
+(obstacle velocity v_j, yaw rate w_j, both known and constant over a step). CBF row (eq. 4.25,
 relative degree 1, linear class-K function gamma h):
 
     [dh/dp . e_t,  dh/dtheta,  0] u  >=  -gamma h_j - dh/dt          (one row per obstacle)
@@ -123,7 +125,7 @@ import osqp
 import scipy.sparse as sp
 
 from ecu.controllers import check_finite_fields, params_from_dict
-from ecu.controllers.ellipse_barrier import (EllipseBarrier, EllipseObstacle, distance_function,
+from ecu.controllers.ellipse_barrier import (EllipseBarrier, EllipseObstacle, circling_obstacle, distance_function,
                                              ellipse_around_rectangle, ellipse_barrier, obstacle_shape_matrix)
 from ecu.controllers.unicycle_model import CircularPath, StraightPath, UnicycleCommand, UnicyclePath, unicycle_step
 from ecu.interfaces import EgoState
@@ -139,7 +141,8 @@ _NO_OBSTACLE_H = 1e6
 @dataclass(frozen=True)
 class ClfCbfUnicycleParams:
     """Configuration of :class:`ClfCbfUnicycleController`: geometry, CLF/CBF gains, weights,
-    input limits, barrier numerics and solver settings (defaults: seed table 4.3, V = 5 m/s)."""
+    input limits, barrier numerics and solver settings (defaults: V = 5 m/s, the speed of table 4.3,
+    which is the single-track model's table; the report gives no unicycle values)."""
 
     # reference
     speed_ref_mps: float = 5.0  # v_d
@@ -461,18 +464,6 @@ def simulate_unicycle(controller: ClfCbfUnicycleController, path: UnicyclePath,
         x = unicycle_step(x, cmd, dt_s)
     return UnicycleSimulation(t, state, s_rec, cmd_rec, min_h, err, cross, fb, debug, obs_rec)
 
-
-def circling_obstacle(center_m: tuple[float, float], radius_m: float, angular_rate_radps: float,
-                      phase_rad: float, semi_axes_m: tuple[float, float]) -> Callable[[float], list[EllipseObstacle]]:
-    """An ellipse driving on a circle (angle phase + rate t), major axis along its velocity."""
-    def at(t_s: float) -> list[EllipseObstacle]:
-        a = phase_rad + angular_rate_radps * t_s
-        c, s = math.cos(a), math.sin(a)
-        vx, vy = -radius_m * angular_rate_radps * s, radius_m * angular_rate_radps * c
-        yaw = a + math.copysign(0.5 * math.pi, angular_rate_radps)
-        return [EllipseObstacle(t_s, center_m[0] + radius_m * c, center_m[1] + radius_m * s, yaw, vx, vy,
-                                angular_rate_radps, semi_axes_m[0], semi_axes_m[1])]
-    return at
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,23 @@ the way still to go).
 distance from the ego's front (centre + ``ego_length_m`` / 2 along the road) to the crosswalk's
 near edge, so the crosswalk is a parameter (``crosswalk_start_m``, ``crosswalk_end_m``,
 ``crosswalk_width_m``, as the scenario's ``[map] crosswalks`` entry), on a straight route.
+
+How a stop is carried out (``stop_profile``, ``[ecu.params.decision]``):
+
+* ``"none"`` (the default, the shipped runs and the training task): ``Decision(stop=True)``, a
+  step of the speed target to 0; the speed PI's step response is the braking (from 15 m/s to a
+  standstill in about 12 s and 50 m, wherever that ends);
+* ``"constant_decel"``: the seed report's "desired braking profile" (sec. 5.3.1, fig. 5.12;
+  ``ecu.braking_profile``). When the agent switches to stop, a profile is anchored at the ego's
+  speed then: keep it, then brake at ``stop_decel_mps2`` (or harder, just as much as needed, if
+  the stop comes too late for that) so that the front stands ``stop_margin_m`` before the
+  crosswalk's near edge. The decision carries it (``Decision.stop_profile``) and the ECU loop
+  evaluates it every 10 ms frame, with its deceleration fed forward to the speed PI. While the
+  agent keeps saying stop the profile stays; a go drops it, and the next stop anchors a new one.
+  A stop decided with the front already at or past the stop point is a plain target of 0.
+  Debug key ``stop_profile_decel_mps2`` (the anchored profile's deceleration, 0 without one).
+  The agent was trained with ``"none"``: with a profile it sees speeds and distances it did not
+  meet in training (it keeps 15 m/s longer), which is a test of the agent, not of the profile.
 """
 from __future__ import annotations
 
@@ -30,6 +47,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ecu.braking_profile import STOP_PROFILES, StopProfile
 from ecu.controllers import check_finite_fields, params_from_dict
 from ecu.interfaces import Decision, EgoState, Route, TrackedObject
 from ecu.observation import crosswalk_span_m, kinematics_observation, road_frame
@@ -172,6 +190,9 @@ class DdqnLaneChangeDecision:
                  "lane_changes": float(self.lane_changes)})
 
 
+MAX_STOP_DECEL_MPS2 = 9.81  # DdqnCrosswalkParams.stop_decel_mps2: 1 g at most
+
+
 @dataclass(frozen=True)
 class DdqnCrosswalkParams:
     policy: str = "crosswalk"  # as DdqnLaneChangeParams.policy
@@ -182,10 +203,21 @@ class DdqnCrosswalkParams:
     observation_range_m: float = 100.0
     lateral_scale_m: float = 20.0
     speed_scale_mps: float = 20.0
+    # how a stop is carried out (module docstring): "none" a target of 0, "constant_decel" the profile
+    stop_profile: str = "none"
+    stop_decel_mps2: float = 1.5  # the profile's comfortable deceleration (harder only if the stop comes late)
+    stop_margin_m: float = 6.0    # the profile's stop point: the ego's front this far before the near edge
 
     def __post_init__(self) -> None:
         check_finite_fields(self, positive=("crosswalk_width_m", "ego_length_m", "observation_range_m",
-                                            "lateral_scale_m", "speed_scale_mps"))
+                                            "lateral_scale_m", "speed_scale_mps", "stop_decel_mps2"),
+                            non_negative=("stop_margin_m",))
+        if not isinstance(self.stop_profile, str) or self.stop_profile not in STOP_PROFILES:
+            raise ValueError(f"DdqnCrosswalkParams.stop_profile must be one of {list(STOP_PROFILES)}, "
+                             f"got {self.stop_profile!r}")
+        if self.stop_decel_mps2 > MAX_STOP_DECEL_MPS2:
+            raise ValueError(f"DdqnCrosswalkParams.stop_decel_mps2 must be at most {MAX_STOP_DECEL_MPS2} m/s^2 "
+                             f"(about 1 g, beyond any comfortable stop), got {self.stop_decel_mps2}")
         for name in ("crosswalk_start_m", "crosswalk_end_m"):
             v = getattr(self, name)
             if v is None:
@@ -219,10 +251,20 @@ class DdqnCrosswalkDecision:
                              f"({self.policy.obs_shape} -> {self.policy.n_actions} actions)")
         self.stops = 0
         self._last: int | None = None
+        self._profile: StopProfile | None = None
 
     def reset(self) -> None:
         self.stops = 0
         self._last = None
+        self._profile = None
+
+    def _start_profile(self, ego: EgoState, route: Route) -> StopProfile | None:
+        """The braking profile of a stop decided now (module docstring), None if not wanted or too late."""
+        p = self.params
+        (ox, oy), c, s = route_frame(route)
+        near, _ = crosswalk_span_m(((ox, oy), c, s), p.crosswalk_start_m, p.crosswalk_end_m, p.crosswalk_width_m)
+        return StopProfile.start((ox, oy), c, s, near - p.stop_margin_m, 0.5 * p.ego_length_m, ego.x_m, ego.y_m,
+                                 ego.speed_mps, p.stop_decel_mps2)
 
     def observation(self, ego: EgoState, objects: Sequence[TrackedObject], route: Route) -> np.ndarray:
         p = self.params
@@ -242,8 +284,14 @@ class DdqnCrosswalkDecision:
         action = self.policy.act(obs)
         if action == STOP and self._last != STOP:
             self.stops += 1
+            if self.params.stop_profile != "none":
+                self._profile = self._start_profile(ego, route)
+        if action != STOP:
+            self._profile = None
         self._last = action
-        return (Decision(route.speed_mps, 0.0, stop=action == STOP),
-                {"action": float(action), "stop": float(action == STOP), "target_speed_mps": route.speed_mps,
-                 "distance_to_crosswalk_m": float(obs[0, 1]) * self.params.observation_range_m,
-                 "stop_decisions": float(self.stops)})
+        dbg = {"action": float(action), "stop": float(action == STOP), "target_speed_mps": route.speed_mps,
+               "distance_to_crosswalk_m": float(obs[0, 1]) * self.params.observation_range_m,
+               "stop_decisions": float(self.stops)}
+        if self.params.stop_profile != "none":
+            dbg["stop_profile_decel_mps2"] = 0.0 if self._profile is None else self._profile.decel_mps2
+        return Decision(route.speed_mps, 0.0, stop=action == STOP, stop_profile=self._profile), dbg

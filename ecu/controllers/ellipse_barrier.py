@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -180,5 +180,20 @@ def ellipse_barrier(pose: Sequence[float], ego_axes: tuple[float, float], obstac
                           phi_rad=float(math.remainder(best_phi, 2.0 * math.pi)))
 
 
-__all__ = ["EllipseObstacle", "ellipse_around_rectangle", "EllipseBarrier", "obstacle_shape_matrix",
-           "distance_function", "ellipse_barrier"]
+
+def circling_obstacle(center_m: tuple[float, float], radius_m: float, angular_rate_radps: float,
+                      phase_rad: float, semi_axes_m: tuple[float, float]) -> Callable[[float], list[EllipseObstacle]]:
+    """An ellipse driving on a circle (polar angle phase + rate t about the centre), its major axis
+    along its velocity, as a unicycle would (v_j = R |rate|, w_j = rate): the moving obstacle of
+    both unicycle CLF-CBF-QPs' fig. 4.9 scenarios."""
+    def at(t_s: float) -> list[EllipseObstacle]:
+        a = phase_rad + angular_rate_radps * t_s
+        c, s = math.cos(a), math.sin(a)
+        vx, vy = -radius_m * angular_rate_radps * s, radius_m * angular_rate_radps * c
+        yaw = a + math.copysign(0.5 * math.pi, angular_rate_radps)
+        return [EllipseObstacle(t_s, center_m[0] + radius_m * c, center_m[1] + radius_m * s, yaw, vx, vy,
+                                angular_rate_radps, semi_axes_m[0], semi_axes_m[1])]
+    return at
+
+__all__ = ["EllipseObstacle", "circling_obstacle", "ellipse_around_rectangle", "EllipseBarrier",
+           "obstacle_shape_matrix", "distance_function", "ellipse_barrier"]

@@ -127,7 +127,7 @@ from ecu.actuation import steer_from_yaw_rate, yaw_rate_from_steer
 from ecu.controllers import params_from_dict
 from ecu.controllers.safety_filter import (ROW_NORM_EPS, STATUS_BAD_INPUT, STATUS_NO_QP, STATUS_UNSATISFIABLE_ROW,
                                            QpSafetyFilter, SafetyFilterParams, circle_cover, object_circle_covers)
-from ecu.interfaces import EgoState, MotionCommand, TrackedObject
+from ecu.interfaces import EgoState, MotionCommand, Route, TrackedObject
 
 _STATUS_EXACT_INFEASIBLE = -4.0  # solver "exact": no input meets every row
 
@@ -336,8 +336,9 @@ class HocbfSafetyFilter(QpSafetyFilter):
         return k
 
     # --- the filter ---------------------------------------------------------------------------
-    def update(self, ego: EgoState, nominal: MotionCommand,
-               objects: Sequence[TrackedObject]) -> tuple[MotionCommand, dict]:
+    def update(self, ego: EgoState, nominal: MotionCommand, objects: Sequence[TrackedObject],
+               route: Route | None = None) -> tuple[MotionCommand, dict]:
+        """``route`` is not used (``ecu.interfaces.SafetyFilter``)."""
         p = self.params
         v = ego.speed_mps
         debug = {"intervened": 0.0, "fallback": 0.0, "qp_status": STATUS_NO_QP, "n_objects": 0.0,
@@ -473,6 +474,6 @@ class PassThroughSafetyFilter:
     def reset(self) -> None:
         pass
 
-    def update(self, ego: EgoState, nominal: MotionCommand,
-               objects: Sequence[TrackedObject]) -> tuple[MotionCommand, dict]:
+    def update(self, ego: EgoState, nominal: MotionCommand, objects: Sequence[TrackedObject],
+               route: Route | None = None) -> tuple[MotionCommand, dict]:
         return nominal, {"intervened": 0.0, "fallback": 0.0}

@@ -1,7 +1,9 @@
 r"""HOCLF-HOCBF-QP controller on the plant's single-track model (safety slot, "hoclf_hocbf_qp").
 
-Seed ch. 4, eq. 4.27-4.37 and table 4.3 (V = 5 m/s nominal, |delta_f| <= 0.7 rad). The seed's
-text is not available here, so the standard HOCLF-HOCBF-QP form is written out: a quadratic
+The rig's own design after seed ch. 4 (table 4.3: V = 5 m/s nominal, |delta_f| <= 0.7 rad),
+written before the report's text was at hand; the report's own controller (eqs. 4.27-4.37: a
+goal-point CLF, steering only, on the linear model of eq. 4.7) is ``report_hoclf_hocbf_qp``. This
+one is the standard HOCLF-HOCBF-QP form: a quadratic
 program over the inputs of a single-track design model and one CLF slack, with one high-order
 control barrier function (HOCBF) per pair of ego and object cover circles and a control Lyapunov
 function (CLF) that keeps the vehicle's yaw motion on the nominal lateral controller's intent.
@@ -119,8 +121,8 @@ about four times its steady-state one (v^2 / L = 25 at 10 m/s); the steering wei
 with the same model gain, so the QP steers little (it brakes), but a steering-led avoidance would
 be optimistic. With the actuator in the model delta would have relative degree 3 in the barrier.
 (2) v_y is not measured; the quasi-steady estimate is wrong in fast transients and with
-saturated tyres. (3) The CLF tracks the nominal yaw rate only (the safety slot gets no route, so
-no lateral or heading error); its relative degree is 1, so no higher-order CLF term is needed.
+saturated tyres. (3) The CLF tracks the nominal yaw rate only (it leaves the route to the
+lateral slot, so no lateral or heading error); its relative degree is 1, so no higher-order CLF term is needed.
 (4) The HOCBF keeps psi_0, psi_1 >= 0 only from states where they hold: already inside the zone
 and closing fast (min_psi1 < 0) the rows can hold while the distance shrinks (a pedestrian 3 m
 ahead at 15 m/s passes through). (5) The squared-distance barrier is a distance-rate rule with
@@ -165,7 +167,7 @@ import scipy.sparse as sp
 from ecu.controllers.safety_filter import (ROW_NORM_EPS, STATUS_BAD_INPUT, STATUS_NO_QP, STATUS_UNSATISFIABLE_ROW,
                                            QpSafetyFilter, SafetyFilterParams, circle_cover, object_circle_covers)
 from ecu.controllers.hoclf_design_model import BufferedFunction, SingleTrackDesignModel, compiled
-from ecu.interfaces import EgoState, MotionCommand, TrackedObject
+from ecu.interfaces import EgoState, MotionCommand, Route, TrackedObject
 from plant.vehicle_params import VehicleParams
 
 _FAR_M = 1.0e4  # unused barrier pairs: an object circle this far from the ego
@@ -376,8 +378,9 @@ class HoclfHocbfQp(QpSafetyFilter):
                 "update_time_us": 0.0, "n_fallbacks": float(self.n_fallbacks),
                 "n_interventions": float(self.n_interventions)}
 
-    def update(self, ego: EgoState, nominal: MotionCommand,
-               objects: Sequence[TrackedObject]) -> tuple[MotionCommand, dict]:
+    def update(self, ego: EgoState, nominal: MotionCommand, objects: Sequence[TrackedObject],
+               route: Route | None = None) -> tuple[MotionCommand, dict]:
+        """``route`` is not used (``ecu.interfaces.SafetyFilter``)."""
         t_start = time.perf_counter()
         p = self.params
         debug = self._initial_debug(nominal)

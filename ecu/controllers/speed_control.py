@@ -24,6 +24,19 @@ so the car does not creep from a residual integral and pulls away from zero.
 The first call after construction or ``reset()`` sets the integrator so that the command starts
 at zero (bumpless: with b = 0 an empty integrator would command ``-k_p v``).
 
+Tracking a profile. With ``target_accel_mps2`` (a_ref, the reference's own acceleration, as a
+desired braking profile gives it: ``ecu.braking_profile``) the law is the tracking form
+
+    u     = k_p (v_ref - v) + I + a_ref                         (b = 1, a_ref fed forward)
+
+which follows a reference with ``v_ref' = a_ref`` without lag on the plant v' = a (the error obeys
+e'' + k_p e' + k_i e = 0), where the I-P form trails a ramp by ``a k_p / k_i`` (3.3 s times the
+deceleration at the default gains). Switching between the two forms is bumpless: the integrator is
+shifted by ``k_p (1 - b) v_ref`` (at the entering frame's reference, and at the last tracked
+reference when leaving), so the command is continuous and a reference step at the switch enters as
+the I-P form lets it (not at all with b = 0). ``target_accel_mps2=None`` (the default) is the law
+above, unchanged. Debug key ``reference_accel_mps2`` (only while tracking).
+
 Output: ``accel_mps2``. Debug keys: ``speed_error_mps``, ``p_term_mps2``, ``i_term_mps2``,
 ``accel_unsat_mps2``, ``limited`` (1.0 when the clamp or the jerk limit changed the command),
 ``standstill_hold``, ``valid`` (0.0 when an input was not finite; the output is then ``a_min``
@@ -75,24 +88,38 @@ class SpeedPIController:
         self.params = SpeedPIParams.from_dict(params)
         self._integral = 0.0
         self._prev_accel: float | None = None
+        self._tracking = False       # the last call had a reference acceleration
+        self._tracked_ref_mps = 0.0  # ... and this reference speed
 
     def reset(self) -> None:
         self._integral = 0.0
         self._prev_accel = None
+        self._tracking = False
+        self._tracked_ref_mps = 0.0
 
     @property
     def integral_mps2(self) -> float:
         return self._integral
 
-    def update(self, ego: EgoState, target_speed_mps: float, dt_s: float) -> tuple[float, dict]:
+    def update(self, ego: EgoState, target_speed_mps: float, dt_s: float,
+               target_accel_mps2: float | None = None) -> tuple[float, dict]:
         p = self.params
         if not (math.isfinite(dt_s) and dt_s > 0.0):
             raise ValueError(f"dt_s must be finite and > 0, got {dt_s}")
         v = ego.speed_mps
-        if not (math.isfinite(v) and math.isfinite(target_speed_mps)):
+        tracking = target_accel_mps2 is not None
+        if not (math.isfinite(v) and math.isfinite(target_speed_mps)
+                and (not tracking or math.isfinite(target_accel_mps2))):
             return p.accel_min_mps2, {"speed_error_mps": 0.0, "p_term_mps2": 0.0, "i_term_mps2": self._integral,
                                       "accel_unsat_mps2": p.accel_min_mps2, "limited": 1.0,
                                       "standstill_hold": 0.0, "valid": 0.0}
+        if tracking != self._tracking and self._prev_accel is not None:
+            # bumpless switch between the I-P and the tracking form (module docstring)
+            ref = target_speed_mps if tracking else self._tracked_ref_mps
+            self._integral += (-1.0 if tracking else 1.0) * p.kp_1ps * (1.0 - p.setpoint_weight) * ref
+        self._tracking = tracking
+        if tracking:
+            self._tracked_ref_mps = target_speed_mps
         error = target_speed_mps - v
         hold = target_speed_mps <= p.standstill_speed_mps and abs(v) <= p.standstill_speed_mps
         if hold:
@@ -100,11 +127,11 @@ class SpeedPIController:
             p_term = 0.0
             u = p.standstill_accel_mps2
         else:
-            p_term = p.kp_1ps * (p.setpoint_weight * target_speed_mps - v)
+            p_term = p.kp_1ps * ((1.0 if tracking else p.setpoint_weight) * target_speed_mps - v)
             if self._prev_accel is None:
                 # Bumpless start: begin from a = 0 (hold the present speed), not from -k_p v.
                 self._integral = -p_term
-            u = p_term + self._integral
+            u = p_term + self._integral + (target_accel_mps2 if tracking else 0.0)
         accel = min(max(u, p.accel_min_mps2), p.accel_max_mps2)
         if self._prev_accel is not None:
             step = p.jerk_max_mps3 * dt_s
@@ -112,6 +139,9 @@ class SpeedPIController:
         if not hold:
             self._integral += dt_s * (p.ki_1ps2 * error + p.kaw_1ps * (accel - u))
         self._prev_accel = accel
-        return accel, {"speed_error_mps": error, "p_term_mps2": p_term, "i_term_mps2": self._integral,
-                       "accel_unsat_mps2": u, "limited": 1.0 if accel != u else 0.0,
-                       "standstill_hold": 1.0 if hold else 0.0, "valid": 1.0}
+        dbg = {"speed_error_mps": error, "p_term_mps2": p_term, "i_term_mps2": self._integral,
+               "accel_unsat_mps2": u, "limited": 1.0 if accel != u else 0.0,
+               "standstill_hold": 1.0 if hold else 0.0, "valid": 1.0}
+        if tracking:
+            dbg["reference_accel_mps2"] = float(target_accel_mps2)
+        return accel, dbg

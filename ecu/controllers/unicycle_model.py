@@ -1,4 +1,5 @@
-r"""The unicycle of the CLF-CBF-QP path follower (``ecu.controllers.clf_cbf_unicycle``, seed eq. 4.18-4.20).
+r"""The unicycle of the CLF-CBF-QP path follower (``ecu.controllers.clf_cbf_unicycle``; the
+report's eqs. 4.1-4.3, with the path parameter of eq. 4.20).
 
 State (x, y, theta) [m, m, rad], command :class:`UnicycleCommand` (forward speed v, yaw rate w):
 

@@ -3,9 +3,10 @@
 Episode ``i`` starts from ``env.reset(seed=seed0 + i)`` (default ``seed0`` = 10 000, far from the
 training seeds) and runs the greedy policy (:class:`~ecu.policy.NumpyPolicy`) until the
 episode terminates or is truncated. ``success`` and ``collision`` are read from the final ``info``.
-With ``cbf=False`` the environment is made as ``gymnasium.make(id, cbf=False)`` (the keyword is
-:data:`CBF_KEYWORD`, or ``EvalOptions.layer_keyword``): the policy acts
-without the CBF-QP layer beneath it; otherwise the environment's default (the layer on) is used.
+The environment is made with the task's CBF-QP layer on (``cbf=True``) or off, by the keywords
+:func:`ecu.learning.tasks.layer_kwargs` gives (``safety=False`` for the lane-change and crosswalk
+tasks; the grid runs its moves through the CLF-CBF-QP, with ``barriers`` on or off, since its
+default "exact" moves have no layer to switch).
 """
 from __future__ import annotations
 
@@ -20,12 +21,8 @@ from typing import Any
 import numpy as np
 
 from ecu.learning.model_card import write_model_card
-from ecu.learning.tasks import check_spaces, make_env, resolve_task
+from ecu.learning.tasks import check_spaces, layer_kwargs, make_env, resolve_task
 from runtime.output_dir import check_output_file
-
-
-# The environments' keyword that switches the CBF-QP layer beneath the policy off (``make(id, cbf=False)``).
-CBF_KEYWORD = "safety"  # the environments' name for the CBF layer (as rig up --no-safety)
 
 
 @dataclass(frozen=True)
@@ -41,7 +38,6 @@ class EvalOptions:
     timing: bool = True              # measure numpy and torch time per decision on the episodes' observations
     update_card: bool = False        # add the summary to the model card beside the weights
     progress: bool = True
-    layer_keyword: str = CBF_KEYWORD
 
     def __post_init__(self) -> None:
         if self.episodes <= 0:
@@ -67,7 +63,7 @@ def evaluate(opts: EvalOptions) -> dict[str, Any]:
     layer = "cbf" if opts.cbf else "no_cbf"
     out = Path(opts.out) if opts.out is not None else default_out(opts.task, layer)
     check_output_file(out, opts.replace)  # before the episodes run, not after
-    env_kwargs = {} if opts.cbf else {opts.layer_keyword: False}
+    env_kwargs = layer_kwargs(opts.task, opts.cbf)
     env = make_env(opts.task, **env_kwargs)
     rows: list[dict[str, Any]] = []
     seen: list[np.ndarray] = []
@@ -149,4 +145,4 @@ def summarize(rows: list[dict[str, Any]], layer: str) -> dict[str, Any]:
     }
 
 
-__all__ = ["CBF_KEYWORD", "EvalOptions", "evaluate", "summarize"]
+__all__ = ["EvalOptions", "evaluate", "summarize"]

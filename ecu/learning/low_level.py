@@ -5,7 +5,8 @@ One :meth:`LowLevel.tick` is one frame of ``ecu/main.py``'s loop without the I/O
     ego          = EgoState from the vehicle outputs (speed = sign(vx) hypot(vx, vy), as the ECU
                    builds it from the CAN frames)
     steer_nom    = lateral.update(ego, offset_route(route, decision.lane_offset_m))    "pure_pursuit"
-    accel_nom    = longitudinal.update(ego, 0 if decision.stop else target, 0.01 s)    "speed_pi"
+    accel_nom    = longitudinal.update(ego, *decision.speed_reference(ego), 0.01 s)     "speed_pi"
+                   (go: the target speed; stop: 0, or the decision's braking profile, as the ECU does)
     cmd          = safety.update(ego, (accel_nom, steer_nom), objects)                 "hocbf_qp" / "none"
     (non-finite cmd -> safe brake, as the ECU does)
     drive, brake = ecu.actuation.accel_to_torques(cmd.accel, ego.speed)
@@ -268,8 +269,8 @@ class LowLevel:
         """One 10 ms frame: controllers on the present state, then the vehicle moves (actors not)."""
         ego = self.ego()
         steer_nom, _ = self.lateral.update(ego, self.route_for(route, decision.lane_offset_m))
-        target = 0.0 if decision.stop else decision.target_speed_mps
-        accel_nom, _ = self.longitudinal.update(ego, target, DT_S)
+        target, target_accel = decision.speed_reference(ego)
+        accel_nom, _ = self.longitudinal.update(ego, target, DT_S, target_accel_mps2=target_accel)
         nominal = MotionCommand(accel_nom, steer_nom)
         st = self.stats
         intervened = fallback = called = False

@@ -13,6 +13,21 @@ TASKS: dict[str, str] = {
 }
 
 
+# How each task is made with its CBF-QP layer beneath the policy on and off (``rig eval [--no-cbf]``).
+# The grid's default low level is "exact" (ideal cell moves, no layer at all): its layer exists only
+# when the moves are driven by the CLF-CBF-QP, and its switch is ``barriers``; the others' is ``safety``.
+LAYER_KWARGS: dict[str, dict[bool, dict[str, Any]]] = {
+    "vve-rig/UnicycleGrid-v0": {True: {"low_level": "clf_cbf", "barriers": True},
+                                False: {"low_level": "clf_cbf", "barriers": False}},
+}
+DEFAULT_LAYER_KWARGS: dict[bool, dict[str, Any]] = {True: {}, False: {"safety": False}}
+
+
+def layer_kwargs(task: str, layer_on: bool) -> dict[str, Any]:
+    """The keyword arguments that make ``task`` with its CBF-QP layer on or off."""
+    return dict(LAYER_KWARGS.get(resolve_task(task), DEFAULT_LAYER_KWARGS)[layer_on])
+
+
 def resolve_task(task: str) -> str:
     """The gymnasium id of ``task`` (an alias of :data:`TASKS` or an id)."""
     return TASKS.get(task, task)

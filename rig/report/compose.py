@@ -13,24 +13,27 @@ from .foxglove import (DOCS_LAYOUT, GNSS_FIX_TOPIC, SCENE_TOPICS, VVE_FRAME_TOPI
                        foxglove_layout, write_docs_layout)
 from .html_page import key_figures, render_html
 from .read_run import RunView, load_run
-from .recording import ReportError
+from .recording import STOP_PROFILE_SPEED, ReportError, series_of
 from .time_series import plot_signals
 from .trajectories import plot_trajectories
-from .vru_metrics import plot_distance, plot_time_to_zone
+from .vru_metrics import plot_distance, plot_time_to_zone, plot_time_to_zone_classes
 from .vve_plots import plot_vve_paths, plot_vve_reaction, plot_vve_yaw
 from .vve_run import VveView, load_vve, vve_figures
 from runtime.output_dir import OutputError, make_output_dir
 
 
 def _base_figures(view: RunView, out: Path, wrote: Callable[[Path], Path]) -> list[Path]:
+    profile = series_of(view.recording, *STOP_PROFILE_SPEED)   # None unless the run followed a braking profile
+    speed = view.speed + ([profile] if profile is not None else [])
     return [wrote(plot_trajectories(view, out / "trajectories.png")),
-            wrote(plot_signals(view, view.speed, "ego speed", "speed [m/s]", out / "speed.png")),
+            wrote(plot_signals(view, speed, "ego speed", "speed [m/s]", out / "speed.png")),
             wrote(plot_signals(view, view.steering, "steering", "road-wheel angle [deg]", out / "steering.png",
                                scale=180.0 / math.pi)),
             wrote(plot_signals(view, view.acceleration, "longitudinal acceleration", "acceleration [m/s^2]",
                                out / "acceleration.png")),
             wrote(plot_distance(view, out / "distance.png")),
-            wrote(plot_time_to_zone(view, out / "time_to_zone.png"))]
+            wrote(plot_time_to_zone(view, out / "time_to_zone.png")),
+            wrote(plot_time_to_zone_classes(view, out / "time_to_zone_classes.png"))]
 
 
 def _vve_figures(view: RunView, vv: VveView, out: Path, wrote: Callable[[Path], Path]) -> list[Path]:

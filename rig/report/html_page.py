@@ -27,7 +27,8 @@ CAPTIONS = {
                         "ego's route; dashed circles: the VRUs' conflict zones. Footprints (ego filled, actors "
                         "outlined, a stroke to the front) at the key moments, coloured as in the legend. Right: zoom "
                         "on the closest approach, with the footprint distance drawn between the closest points.",
-    "speed.png": "Ego speed. Shaded: ticks on which the safety filter changed the nominal command.",
+    "speed.png": "Ego speed. Shaded: ticks on which the safety filter changed the nominal command. Dash-dotted "
+                 "(a run whose decision follows a desired braking profile when it stops): that profile's speed.",
     "steering.png": "Road-wheel angle: nominal (path tracker), command after the safety filter, plant's actual.",
     "acceleration.png": "Longitudinal acceleration: nominal (speed controller), command after the safety filter, "
                         "plant's actual.",
@@ -36,6 +37,11 @@ CAPTIONS = {
     "time_to_zone.png": "Time to zone: time until the footprint, moving at its current velocity, touches the VRU's "
                         "conflict zone (0 inside it; not drawn when stopped or heading past it). Where the curves "
                         "cross, ego and VRU would arrive together.",
+    "time_to_zone_classes.png": "Time-to-zone classes of the seed report's TTZ plots (figs. 5.13, 5.15): each world "
+                                "tick a circle at (ego's TTZ, VRU's TTZ), red when both are below 2 s (very "
+                                "urgent), orange below 4 s, blue below 6 s, grey otherwise (shaded: the squares "
+                                "where each holds; dotted: equal times, a zone gap of 0). Ticks with a TTZ undefined "
+                                "(stopped, heading past the zone) have no circle and count as none.",
 }
 
 VVE_CAPTIONS = {

@@ -96,4 +96,6 @@ def signal_style(label: str) -> dict:
         return dict(color="#444444", ls="--", lw=1.2)
     if label.startswith("command"):
         return dict(color="#d9480f", lw=1.4)
+    if label.startswith("desired"):
+        return dict(color="#9c36b5", ls="-.", lw=1.4)
     return dict(color=COLORS["ego"], lw=1.6)

@@ -19,6 +19,9 @@ SPEED = (("actual (plant, or in a VVE replay the car's GNSS)",
           (("/telemetry/plant", "speed_mps"), ("/can/VehicleDynamics", "signals.LongitudinalSpeed"),
            ("/world/gnss_fix", "speed_mps"))),
          ("target (ECU decision layer)", (("/telemetry/ecu", "decision_target_speed_mps"),)))
+# the desired braking profile of a stop (ecu/braking_profile.py), drawn on the speed plot where the run
+# has one (a decision with stop_profile on); not in SPEED, so the Foxglove layout stays as it is
+STOP_PROFILE_SPEED = ("desired braking profile (ECU, while stopping)", (("/telemetry/ecu", "stop_profile_speed_mps"),))
 STEERING = (("nominal (path tracker)", (("/telemetry/ecu", "steer_nominal_rad"),)),
             ("command (after the safety filter)", (("/telemetry/ecu", "steer_cmd_rad"),
                                                    ("/can/SteeringCommand", "signals.SteerAngleCmd"))),

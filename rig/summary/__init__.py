@@ -54,6 +54,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
     return {
         "scenario": sup.scenario.name, "run_dir": str(sup.run_dir),
         "time_mode": "realtime" if sup.opts.realtime else "lockstep", "safety": sup.opts.safety,
+        "plant": {"tyre_wheel_model": sup.scenario.plant.tyre_wheel_model},
         "verdict": verdict, "reason": reason,
         "error_detected_monotonic_ns": sup.error_detected_ns,
         "collision": bool(world.get("collision", False)), "min_distance_m": world.get("min_distance_m"),

@@ -19,6 +19,8 @@ def _head(s: dict) -> list[str]:
         f"VERDICT: {s['verdict'].upper()}",
         f" {s['reason']}",
     ]
+    if (s.get("plant") or {}).get("tyre_wheel_model", "rig") != "rig":
+        lines.append(" plant: the report's Modified Dugoff tyre and Delta-omega wheel model (eqs. 5.4-5.6)")
     lines += _vve(s.get("vve"))
     lines += ["-" * RULE,
               f" collision: {'YES' if s['collision'] else 'no'}    minimum distance: "

@@ -19,27 +19,13 @@ from ecu.controllers.clf_cbf_unicycle import (ClfCbfUnicycleController, ClfCbfUn
 from ecu.controllers.ellipse_barrier import EllipseObstacle, ellipse_around_rectangle, ellipse_barrier
 from ecu.controllers.unicycle_model import CircularPath, StraightPath, UnicycleCommand, unicycle_step
 from ecu.interfaces import EgoState
+from ellipse_geometry_reference import boundary, implicit   # tests/ecu/, beside this file
 
 P0 = ClfCbfUnicycleParams()
 EGO_AXES = (P0.ego_semi_major_m, P0.ego_semi_minor_m)
 
 
 # ----------------------------------------------------------------------------- independent geometry
-
-def boundary(cx, cy, yaw, a, b, n):
-    t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
-    c, s = math.cos(yaw), math.sin(yaw)
-    x, y = a * np.cos(t), b * np.sin(t)
-    return np.column_stack((cx + c * x - s * y, cy + s * x + c * y))
-
-
-def implicit(pts, cx, cy, yaw, a, b):
-    """(x/a)^2 + (y/b)^2 of points in the frame of the ellipse (<= 1 inside)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    dx, dy = pts[:, 0] - cx, pts[:, 1] - cy
-    u, v = c * dx + s * dy, -s * dx + c * dy
-    return (u / a) ** 2 + (v / b) ** 2
-
 
 def brute_force_h(pose, ego_axes, o, margin, n=400_000):
     pts = boundary(pose[0], pose[1], pose[2], ego_axes[0], ego_axes[1], n)

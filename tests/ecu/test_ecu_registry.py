@@ -20,7 +20,7 @@ def test_slots_and_names():
     assert known_controllers("decision") == ["ddqn_crosswalk", "ddqn_lane_change", "none"]
     assert known_controllers("lateral") == ["cdob_pid", "pid", "pure_pursuit"]
     assert known_controllers("longitudinal") == ["speed_pi"]
-    assert known_controllers("safety") == ["hocbf_qp", "hoclf_hocbf_qp", "none"]
+    assert known_controllers("safety") == ["hocbf_qp", "hoclf_hocbf_qp", "none", "report_hoclf_hocbf_qp"]
 
 
 @pytest.mark.parametrize("slot,name", [(s, n) for s in REGISTRY for n in REGISTRY[s]])

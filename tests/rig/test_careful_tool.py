@@ -85,15 +85,16 @@ def test_outputs_never_go_over_tracked_files(tmp_path):
 
 
 def test_rig_eval_writes_under_runs_not_beside_the_shipped_weights(tmp_path, rig):
-    weights = ROOT / "ecu" / "policies" / "grid" / "policy.npz"
+    # lane2: one episode takes seconds (the grid's, driven through its CLF-CBF-QP, minutes)
+    weights = ROOT / "ecu" / "policies" / "lane2" / "policy.npz"
     beside = weights.parent / "eval_cbf.json"
     before = beside.read_bytes() if beside.exists() else None
-    p = _rig(rig, "eval", "grid", "--weights", str(weights), "--episodes", "2", "--quiet", cwd=tmp_path)
+    p = _rig(rig, "eval", "lane2", "--weights", str(weights), "--episodes", "1", "--quiet", cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
-    written = list((tmp_path / "runs").glob("eval-grid-*/eval_cbf.json"))
+    written = list((tmp_path / "runs").glob("eval-lane2-*/eval_cbf.json"))
     assert len(written) == 1 and f"results: runs/{written[0].parent.name}/eval_cbf.json" in p.stdout
     assert (beside.read_bytes() if beside.exists() else None) == before
-    p = _rig(rig, "eval", "grid", "--weights", str(weights), "--episodes", "2", "--out", str(beside), cwd=tmp_path)
+    p = _rig(rig, "eval", "lane2", "--weights", str(weights), "--episodes", "1", "--out", str(beside), cwd=tmp_path)
     assert p.returncode == 2 and "tracked by git" in p.stderr
 
 

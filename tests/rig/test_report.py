@@ -29,7 +29,8 @@ from recorder.main import McapRecorder
 from rig.report import (DOCS_LAYOUT, DOCS_LAYOUT_VRU_IDS, foxglove_layout, load_run, message_path_values, report,
                         split_message_path)
 
-PNGS = ("trajectories.png", "speed.png", "steering.png", "acceleration.png", "distance.png", "time_to_zone.png")
+PNGS = ("trajectories.png", "speed.png", "steering.png", "acceleration.png", "distance.png", "time_to_zone.png",
+        "time_to_zone_classes.png")
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -161,7 +162,8 @@ def test_report_of_a_small_recording_in_process(tmp_path):
     out = tmp_path / "run" / "report"
     for name in PNGS:
         assert f"wrote {out / name}" in lines
-        _check_png(out / name, content=name in ("trajectories.png", "distance.png", "time_to_zone.png"))
+        _check_png(out / name, content=name in ("trajectories.png", "distance.png", "time_to_zone.png",
+                                                     "time_to_zone_classes.png"))
     assert result["key_figures"]["verdict"] == "unknown"   # no summary.json
     assert any("no summary.json" in w for w in result["warnings"])
     page = (out / "report.html").read_text()
@@ -216,7 +218,7 @@ def unit_and_vve_figures(tmp_path, monkeypatch) -> dict:
 
 def test_legend_and_label_text_is_large_enough_to_read_and_inside_the_figure(unit_and_vve_figures):
     from matplotlib.text import Text
-    assert len(unit_and_vve_figures) == 6 + 9
+    assert len(unit_and_vve_figures) == 7 + 10
     for name, fig in unit_and_vve_figures.items():
         renderer = fig.canvas.get_renderer()
         for leg in _legends(fig):

@@ -30,7 +30,8 @@ from virtual_env.frame_transform import FrameTransform, enu_to_geodetic
 CAR_DRIVE = Path(__file__).resolve().parents[1] / "gnss" / "data" / "rtklib-py_demo5_b34f_f.pos"
 START_S = 2571.0   # seconds into the drive the automatic segment starts (the car at about 8.4 m/s)
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-BASE_PNGS = ("trajectories.png", "speed.png", "steering.png", "acceleration.png", "distance.png", "time_to_zone.png")
+BASE_PNGS = ("trajectories.png", "speed.png", "steering.png", "acceleration.png", "distance.png", "time_to_zone.png",
+        "time_to_zone_classes.png")
 
 
 def _check_png(path: Path, min_w: int = 800, min_h: int = 400) -> None:

@@ -6,7 +6,8 @@ import math
 import pytest
 
 from virtual_env.geometry import Footprint
-from virtual_env.metrics import DiscZone, PolygonZone, RunMetrics, VruMetrics, time_to_zone_s
+from virtual_env.metrics import (TTZ_BLUE_S, TTZ_CLASSES, TTZ_ORANGE_S, TTZ_RED_S, DiscZone, PolygonZone, RunMetrics,
+                                 VruMetrics, time_to_zone_s, ttz_class)
 
 DT = 0.01
 EGO_L, EGO_W = 4.5, 1.8
@@ -265,3 +266,60 @@ def test_run_metrics_two_vrus():
     assert s["vrus"][1]["passed"] is True and s["vrus"][1]["collision"] is False
     assert rm.vrus[12].ttc_horizon_s == 5.0
     assert RunMetrics().summary() == {"vrus": [], "collision": False, "min_distance_m": None, "passed": None}
+
+
+# --- the seed report's TTZ classes (sec. 5.3.1, fig. 5.13) ----------------------------------------
+
+def test_ttz_class_bounds_are_the_reports_and_strict():
+    assert (TTZ_RED_S, TTZ_ORANGE_S, TTZ_BLUE_S) == (2.0, 4.0, 6.0)
+    assert TTZ_CLASSES == ("red", "orange", "blue", "none")
+    below = lambda x: math.nextafter(x, 0.0)
+    cases = [
+        ((0.0, 0.0), "red"),                      # both in the zone
+        ((0.0, below(2.0)), "red"),
+        ((below(2.0), below(2.0)), "red"),
+        ((2.0, 2.0), "orange"),                   # exactly 2 s is not "less than 2 s"
+        ((1.0, 2.0), "orange"),                   # the worse of the two decides
+        ((2.0, 0.0), "orange"),
+        ((below(4.0), 0.5), "orange"),
+        ((4.0, 4.0), "blue"),
+        ((0.0, 4.0), "blue"),
+        ((below(6.0), below(6.0)), "blue"),
+        ((6.0, 6.0), "none"),                     # exactly 6 s is none
+        ((6.0, 0.0), "none"),
+        ((0.0, math.inf), "none"),                # one stopped or heading past: not both below
+        ((math.inf, 0.0), "none"),
+        ((math.inf, math.inf), "none"),
+        ((None, 1.0), "none"),                    # JSON's null for inf
+        ((1.0, None), "none"),
+        ((math.nan, 1.0), "none"),
+        ((1.0, math.nan), "none"),
+    ]
+    for (ego, vru), want in cases:
+        assert ttz_class(ego, vru) == want, (ego, vru)
+        assert ttz_class(vru, ego) == want, (vru, ego)   # symmetric: "both"
+
+
+def test_ttz_class_counts_in_the_summary_match_the_reference_ttz():
+    # the pedestrian first, close (red, orange, none); then the ego first from farther (blue too)
+    seen = set()
+    for ego_fn, ped_y0 in ((ego_constant, -3.003), (lambda t: ego_constant(t, x_front0=-55.0), -14.003)):
+        m, ref = run(ego_fn, ped_y0=ped_y0)
+        s = check_against_reference(m, ref, collision_expected=False)
+        want = dict.fromkeys(TTZ_CLASSES, 0)
+        for _t, _d, _ttc, tze, tzp, _rec in ref:
+            worst = max(tze, tzp)
+            want["red" if worst < 2.0 else "orange" if worst < 4.0 else "blue" if worst < 6.0 else "none"] += 1
+        assert s["ttz_class_ticks"] == want
+        assert sum(s["ttz_class_ticks"].values()) == s["ticks"]
+        seen |= {k for k, n in want.items() if n}
+        json.dumps(s, allow_nan=False)
+    assert seen == set(TTZ_CLASSES)
+    # no zone: every tick is "none"; reset clears the counts
+    m2 = VruMetrics(4)
+    f = Footprint(0, 0, 0, 1, 1)
+    for k in range(5):
+        m2.update(k * DT, f, (1.0, 0.0), f.translated(5, 0), (0.0, 0.0))
+    assert m2.summary()["ttz_class_ticks"] == {"red": 0, "orange": 0, "blue": 0, "none": 5}
+    m2.reset()
+    assert m2.summary()["ttz_class_ticks"] == dict.fromkeys(TTZ_CLASSES, 0)

@@ -95,3 +95,22 @@ def test_every_episode_end_says_success_and_collision():
 def test_unknown_settings_fail_with_the_known_ones_named(env_id):
     with pytest.raises(ValueError, match="unknown parameter"):
         gym.make(env_id, no_such_setting=1)
+
+
+def test_rig_eval_switches_each_tasks_own_layer():
+    """``rig eval --no-cbf`` once passed ``safety=False`` to every task: the grid refused it (its layer
+    is the CLF-CBF-QP's ``barriers``, and its default exact moves have none). Each task is made here
+    with its layer on and off, as ``rig eval`` makes it."""
+    from ecu.learning.tasks import layer_kwargs, make_env
+    for task in ("grid", "lane2", "lane3", "crosswalk"):
+        for on in (True, False):
+            env = make_env(task, **layer_kwargs(task, on))
+            try:
+                env.reset(seed=0)
+                cfg = env.unwrapped.config
+                if task == "grid":
+                    assert (cfg.low_level, cfg.barriers) == ("clf_cbf", on)
+                else:
+                    assert cfg.safety is on
+            finally:
+                env.close()
