@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from rig.dask_executor import open_executor
 from rig.runner import OptionError, PlannedRun, check_jobs, check_out, check_scenario, default_jobs, run_all
 from runtime.output_dir import make_output_dir
 
@@ -27,6 +28,7 @@ class CatalogueOptions:
     jobs: int = 0
     progress: bool = True
     replace: bool = False               # ``out`` holds an earlier catalogue: remove it first
+    executor: str | None = None         # None or "local": this machine's cores; "dask://HOST:PORT": a Dask cluster
 
 
 def catalogue_scenarios() -> list[str]:
@@ -113,16 +115,22 @@ def write_table(rows: list[dict], found: dict, out: Path) -> str:
 def catalogue(opts: CatalogueOptions) -> int:
     try:
         names = check_options(opts)   # before any run, and before the folder is made
+        executor = open_executor(opts.executor, opts.jobs)
     except OptionError as exc:
         print(f"rig catalogue: {exc}", file=sys.stderr)
         return 2
     make_output_dir(opts.out, "catalogue", opts.replace)
     jobs = default_jobs(opts.jobs)
     plan = planned_runs(opts.out, names)
-    print(f"catalogue: {len(names)} scenarios x safety off/on = {len(plan)} runs, {jobs} in parallel -> {opts.out}",
+    where = executor.describe() if executor else f"{jobs} in parallel"
+    print(f"catalogue: {len(names)} scenarios x safety off/on = {len(plan)} runs, {where} -> {opts.out}",
           file=sys.stderr)
     t0 = time.monotonic()
-    rows = run_all(plan, _summary_columns, jobs=jobs, progress=opts.progress, wall_digits=1, t0=t0)
+    if executor:
+        with executor:
+            rows = executor.run_all(plan, _summary_columns, progress=opts.progress, wall_digits=1, t0=t0)
+    else:
+        rows = run_all(plan, _summary_columns, jobs=jobs, progress=opts.progress, wall_digits=1, t0=t0)
     found = finding(rows)
     print(write_table(rows, found, opts.out))
     print(f"wrote table.md and results.json in {opts.out} ({time.monotonic() - t0:.0f} s)")

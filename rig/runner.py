@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
+from runtime import child_process
 from runtime.output_dir import OutputError, check_output_dir
 
 
@@ -57,17 +58,19 @@ class Run:
         return json.loads((self.out / "summary.json").read_text())
 
 
-def run_up(out: Path, *args: str, timeout_s: float | None = None, save_stdout: bool = False) -> Run:
+def run_up(out: Path, *args: str, timeout_s: float | None = None, save_stdout: bool = False,
+           die_with_parent: bool = False) -> Run:
     """Run ``rig up --out OUT ARGS...`` to its end (stdin closed, output captured).
 
     A command that cannot be started gives a :class:`Run` with ``returncode`` None and the reason
     in ``stderr``; a run that outlasts ``timeout_s`` raises ``subprocess.TimeoutExpired``. With
     ``save_stdout`` the output is also kept as ``OUT/rig_up.stdout.txt`` (if the folder exists).
+    With ``die_with_parent`` the ``rig up`` is ended (SIGTERM) if the thread that started it dies.
     """
     t0 = time.monotonic()
     try:
         p = subprocess.run(up_command(out, *args), capture_output=True, text=True, timeout=timeout_s,
-                           stdin=subprocess.DEVNULL)
+                           stdin=subprocess.DEVNULL, preexec_fn=child_process.die_with_parent if die_with_parent else None)
     except OSError as exc:
         return Run(None, out, "", f"rig up did not start: {exc}", round(time.monotonic() - t0, 3))
     run = Run(p.returncode, out, p.stdout, p.stderr, time.monotonic() - t0)

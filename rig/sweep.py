@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rig.dask_executor import open_executor
 from rig.runner import (OptionError, PlannedRun, check_jobs, check_out, check_scenario, default_jobs,
                         run_all)
 from runtime.output_dir import make_output_dir
@@ -49,6 +50,7 @@ class SweepOptions:
     progress: bool = True
     check: str | None = None   # "delay-tolerance": check seed fig. 3.10's finding on the results
     replace: bool = False      # ``out`` holds an earlier sweep: remove it first
+    executor: str | None = None   # None or "local": this machine's cores; "dask://HOST:PORT": a Dask cluster
 
 
 def _axis(spec: str, option: str) -> tuple[str, list[str]]:
@@ -301,15 +303,23 @@ def check_delay_tolerance(rows: list[dict], delay_s: float = 0.3) -> tuple[bool,
 def sweep(opts: SweepOptions) -> int:
     try:
         grid = check_options(opts)   # before any run, and before the sweep's folder is made
+        executor = open_executor(opts.executor, opts.jobs)   # the cluster answers before the folder is made
     except OptionError as exc:
         print(f"rig sweep: {exc}", file=sys.stderr)
         return 2
     make_output_dir(opts.out, "sweep", opts.replace)
     jobs = default_jobs(opts.jobs)
-    print(f"sweep of {opts.scenario}: {len(grid)} runs, {jobs} in parallel -> {opts.out}", file=sys.stderr)
+    where = executor.describe() if executor else f"{jobs} in parallel"
+    print(f"sweep of {opts.scenario}: {len(grid)} runs, {where} -> {opts.out}", file=sys.stderr)
     t0 = time.monotonic()
-    rows = run_all(planned_runs(opts, grid), _summary_columns, jobs=jobs, progress=opts.progress,
-                   wall_digits=2, save_stdout=True, t0=t0)
+    plan = planned_runs(opts, grid)
+    if executor:
+        with executor:
+            rows = executor.run_all(plan, _summary_columns, progress=opts.progress, wall_digits=2, save_stdout=True,
+                                    t0=t0)
+    else:
+        rows = run_all(plan, _summary_columns, jobs=jobs, progress=opts.progress, wall_digits=2, save_stdout=True,
+                       t0=t0)
     write_results(rows, opts.out)
     plots = plot_results(rows, opts.out, opts.overlay_delays_s)
     errors = [r for r in rows if r["verdict"] == "error"]
