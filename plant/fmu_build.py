@@ -42,7 +42,7 @@ from runtime.native_build import (CACHE_ENV, CFLAGS, NativeBuildError, build_onc
 MODEL_IDENTIFIER = "VehicleSingleTrack"
 FMU_FILENAME = f"{MODEL_IDENTIFIER}.fmu"
 _HERE = Path(__file__).resolve().parent
-_KEY_SOURCES = ("vehicle_model.py", "vehicle_params.py", "fmu_build.py", "fmi2_cs_wrapper.c")
+_KEY_SOURCES = ("vehicle_model.py", "vehicle_signals.py", "vehicle_params.py", "fmu_build.py", "fmi2_cs_wrapper.c")
 _FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
 _GEN_BASENAME = "vehicle_model_gen"
 _LOG_CATEGORIES = (("logStatusError", "errors (always reported)"), ("logCalls", "calls of FMI functions"))

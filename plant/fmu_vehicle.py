@@ -33,7 +33,7 @@ from fmpy.fmi2 import (
     fmi2ValueReference,
 )
 
-from plant.vehicle_model import INITIAL_CONDITION_NAMES, INPUT_NAMES, OUTPUT_NAMES
+from plant.vehicle_signals import INITIAL_CONDITION_NAMES, INPUT_NAMES, OUTPUT_NAMES
 from plant.vehicle_params import VehicleParams
 
 _STATUS_LABELS = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")

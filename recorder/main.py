@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import ctypes.util
+import heapq
 import json
 import logging
 import os
@@ -54,7 +55,7 @@ from mcap.writer import CompressionType, Writer
 from recorder.channels import schema_for
 from recorder.chunk_index_spool import spool_chunk_indexes
 from recorder.recovery import PROGRESS, PROGRESS_FILE, TIME_METADATA
-from runtime.control_plane import ControlPlane, decode_records, key_source, open_session
+from runtime.control_plane import TICK_TOPIC, ControlPlane, decode_records, key_source, open_session
 from runtime.run_config import RunConfig
 
 log = logging.getLogger("recorder")
@@ -85,8 +86,15 @@ class McapRecorder:
     simulated time, ``publish_time`` = the simulated time (0 keeps both at the simulated time).
     ``foxglove``: a :class:`recorder.foxglove.FoxgloveScene` that adds Foxglove's messages, or None."""
 
-    def __init__(self, run_dir: Path, can_channel: str = "vcan0", wall_t0_ns: int = 0, foxglove=None) -> None:
+    def __init__(self, run_dir: Path, can_channel: str = "vcan0", wall_t0_ns: int = 0, foxglove=None,
+                 lockstep_processes: tuple[str, ...] = ()) -> None:
         self.wall_t0_ns = int(wall_t0_ns)
+        self._merge_rank = {n: i for i, n in enumerate(lockstep_processes)}
+        self._merge_heap: list = []
+        self._merge_latest: dict[str, int] = {}
+        self._merge_seq = 0
+        self._merge_max = -1
+        self.batches_merged_early = 0   # written before every process had passed their tick (a quiet process)
         self._f = open(run_dir / "run.mcap", "wb")
         self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.NONE)
         self._w.start(profile="", library="vve-rig recorder")
@@ -169,6 +177,48 @@ class McapRecorder:
             self.bad_batches += 1
             log.warning("dropped a malformed record batch from %s: %s", source, exc)
             return
+        tick = None
+        if records and records[0][0] == TICK_TOPIC:
+            tick, records = records[0][1], records[1:]
+        self.per_source[source] += len(records)
+        self.records_in += len(records)
+        if tick is not None and source in self._merge_rank:
+            self._merge_in(source, tick, records)
+        else:
+            self._write_batch(records)
+        # The chunk closes (and goes to the kernel) every CHUNK_MAX_AGE_S: what a kill -9 can lose,
+        # against one index entry in memory per chunk (see the module docstring)
+        self._candump.flush()
+        self.close_chunk_if_old()
+        self.busy_s += time.perf_counter() - t0
+        self.cpu_s += time.thread_time() - c0
+
+    # Lockstep: the processes' batches reach the recorder in no fixed order across processes (the
+    # ticks travel on the barrier, the batches on Zenoh), so they wait here and are written tick by
+    # tick, each tick's in the order of ``lockstep_processes``: the same file whatever the arrival
+    # order. A process sends at most one batch per tick, in order, so once every process has sent a
+    # batch of tick k or later, all batches up to k are in. One that goes quiet would hold the rest
+    # back: beyond MERGE_WINDOW_TICKS waiting, the oldest tick is written anyway (counted).
+    MERGE_WINDOW_TICKS = 200
+
+    def _merge_in(self, source: str, tick: int, records: list) -> None:
+        heapq.heappush(self._merge_heap, (tick, self._merge_rank[source], self._merge_seq, records))
+        self._merge_seq += 1
+        if tick > self._merge_latest.get(source, -1):
+            self._merge_latest[source] = tick
+        self._merge_max = max(self._merge_max, tick)
+        safe = min(self._merge_latest.get(n, -1) for n in self._merge_rank)
+        heap = self._merge_heap
+        while heap and (heap[0][0] <= safe or self._merge_max - heap[0][0] > self.MERGE_WINDOW_TICKS):
+            if heap[0][0] > safe:
+                self.batches_merged_early += 1
+            self._write_batch(heapq.heappop(heap)[3])
+
+    def _merge_flush(self) -> None:
+        while self._merge_heap:
+            self._write_batch(heapq.heappop(self._merge_heap)[3])
+
+    def _write_batch(self, records: list) -> None:
         fox = self._fox
         for topic, t_ns, data in records:
             self._write(topic, t_ns, data)
@@ -184,14 +234,6 @@ class McapRecorder:
                     self._write(ftopic, ft_ns, fdata)
         if fox is not None:
             self._derive(fox.flush, "/world/actors")
-        self.per_source[source] += len(records)
-        self.records_in += len(records)
-        # The chunk closes (and goes to the kernel) every CHUNK_MAX_AGE_S: what a kill -9 can lose,
-        # against one index entry in memory per chunk (see the module docstring)
-        self._candump.flush()
-        self.close_chunk_if_old()
-        self.busy_s += time.perf_counter() - t0
-        self.cpu_s += time.thread_time() - c0
 
     def _progress(self) -> None:
         os.pwrite(self._progress_fd, PROGRESS.pack(self.records_written), 0)
@@ -219,14 +261,19 @@ class McapRecorder:
                 "bad_batches": self.bad_batches, "wall_t0_ns": self.wall_t0_ns,
                 "records_in": self.records_in, "records_written": self.records_written,
                 "queue_peak_batches": self.queue_peak_batches, "memory_trims": self.memory_trims,
+                "batches_merged_early": self.batches_merged_early,
                 "busy_s": round(self.busy_s, 6), "cpu_s": round(self.cpu_s, 6),
                 "cpu_us_per_record_in": round(1e6 * self.cpu_s / self.records_in, 2) if self.records_in else None,
                 "foxglove": {"enabled": self._fox is not None, "written": dict(fox),
+                             "scenes_unparked_early": getattr(self._fox, "scenes_unparked_early", 0),
                              "unconvertible": dict(self.foxglove_unconvertible)}}
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            self._merge_flush()   # the ticks still waiting for a process that ended
+            if self._fox is not None:
+                self._derive(self._fox.finish, "/world/actors")   # the scenes still waiting for a pose
             self._w.finish()
             self._f.close()
             if self._chunk_index_spool is not None:
@@ -258,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
         fox = FoxgloveScene(cfg.scenario, cfg.options.get("vve"), wall_t0_ns)
     except Exception as exc:  # the recording goes on with the rig's own channels
         log.warning("no Foxglove channels in this recording: %s: %s", type(exc).__name__, exc)
-    rec = McapRecorder(Path(cfg.run_dir), cfg.can.channel, wall_t0_ns=wall_t0_ns, foxglove=fox)
+    rec = McapRecorder(Path(cfg.run_dir), cfg.can.channel, wall_t0_ns=wall_t0_ns, foxglove=fox,
+                       lockstep_processes=cfg.lockstep_processes)
     expected: dict[str, int] | None = None
     finish_deadline = None
     missing: dict[str, int] = {}

@@ -21,7 +21,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
                          can_host=args.can_host, can_port=args.can_port, seed=args.seed,
                          progress=not args.quiet, lateral=args.lateral,
                          impairment=impairment_from_args(args), rate_scale=args.rate_scale,
-                         vve=vve_from_args(args), deployment=args.deployment, allow_network=args.allow_network)
+                         vve=vve_from_args(args), deployment=args.deployment, allow_network=args.allow_network,
+                         lockstep_barrier=args.lockstep_barrier)
         return up(opts)
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
@@ -141,7 +142,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                             laterals=[c for c in (args.lateral or "").split(",") if c],
                             seeds=_numbers(args.seeds, int, "--seeds"), extra_args=args.up_arg, jobs=args.jobs,
                             overlay_delays_s=_numbers(args.overlay, float, "--overlay"),
-                            progress=not args.quiet, check=args.check, replace=args.replace)
+                            progress=not args.quiet, check=args.check, replace=args.replace,
+                            executor=args.executor)
         return sweep(opts)
     except (ScenarioError, ValueError) as exc:
         print(f"rig sweep: {exc}", file=sys.stderr)
@@ -167,7 +169,7 @@ def _cmd_catalogue(args: argparse.Namespace) -> int:
     names = [n for n in (args.scenarios or "").split(",") if n]
     try:
         return catalogue(CatalogueOptions(out=out, scenarios=names or None, jobs=args.jobs, progress=not args.quiet,
-                                          replace=args.replace))
+                                          replace=args.replace, executor=args.executor))
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
         return 2
@@ -292,6 +294,9 @@ def _add_up_parser(sub) -> None:
                         "default: all on this machine, loopback")
     u.add_argument("--allow-network", action="store_true",
                    help="let a --deployment put the rig's traffic (UDP, CAN over IP, Zenoh) off loopback")
+    u.add_argument("--lockstep-barrier", choices=["udp", "zenoh"], default="udp",
+                   help="lockstep: carry the ticks as loopback datagrams (default; Zenoh anyway when a deployment "
+                        "leaves loopback) or on the Zenoh control plane (as before; for comparison)")
     u.add_argument("--rate-scale", type=_rate_scale, default=1, metavar="N",
                    help="load test: send every periodic CAN frame and datagram N times per cycle (1-100)")
     _add_impairment_options(u)
@@ -373,6 +378,9 @@ def _add_run_set_parsers(sub) -> None:
     w.add_argument("--seeds", default=None, metavar="S1,S2,...", help="grid of seeds")
     w.add_argument("--overlay", default=None, metavar="D1,D2,...", help="delays [s] to draw trajectory overlays at")
     w.add_argument("--jobs", type=int, default=0, help="runs in parallel (default: the number of cores)")
+    w.add_argument("--executor", default="local", metavar="local|dask://HOST:PORT",
+                   help="where the runs run: this machine's cores (default), or a Dask distributed scheduler's "
+                        "workers, each run's folder brought back into --out")
     w.add_argument("--up-arg", action="append", default=[], help="extra argument for every rig up (repeatable)")
     w.add_argument("--check", choices=["delay-tolerance"], default=None,
                    help="check a finding on the results (exit 1 if it does not hold)")
@@ -385,6 +393,9 @@ def _add_run_set_parsers(sub) -> None:
     c.add_argument("--scenarios", default=None, metavar="S1,S2,...", help="only these (default: catalogue = true)")
     c.add_argument("--out", type=Path, default=None, help="folder (default: a new one under runs/)")
     c.add_argument("--jobs", type=int, default=0, help="runs in parallel (default: the number of cores)")
+    c.add_argument("--executor", default="local", metavar="local|dask://HOST:PORT",
+                   help="where the runs run: this machine's cores (default), or a Dask distributed scheduler's "
+                        "workers")
     c.add_argument("--replace", action="store_true", help="--out holds an earlier catalogue: remove it first")
     c.add_argument("--quiet", action="store_true", help="no progress line")
     c.set_defaults(func=_cmd_catalogue)

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from runtime.child_process import die_with_parent
+from runtime.lockstep_barrier import RESEND_S, UdpBarrierServer, ZenohBarrierServer
 from runtime.output_dir import check_output_dir, make_output_dir
 from rig.deployment import Deployment, load_deployment
 from rig.process_table import CAN_BUS_MODULE, processes_for
@@ -75,17 +77,8 @@ class UpOptions:
     vve: VveOptions | None = None                     # VVE mode: a recorded GNSS trace plays the car
     deployment: Path | None = None                      # --deployment FILE: processes on the lab's hosts
     allow_network: bool = False                         # --allow-network: a deployment may leave loopback
+    lockstep_barrier: str = "udp"                       # udp (loopback datagrams) or zenoh; off loopback: zenoh
     options: dict = field(default_factory=dict)
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: the kernel sends it SIGTERM when the supervisor dies, however
-    it dies (Linux prctl PR_SET_PDEATHSIG), so no rig process outlives a killed supervisor."""
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
 def free_port(kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1") -> int:
@@ -157,6 +150,7 @@ class Supervisor:
         self.can_description: str | None = None
         self._heard: dict[str, float] = {}   # real time: when each process was last heard of
         self._failed: set[str] = set()
+        self.barrier = None   # lockstep: the tick carrier (runtime.lockstep_barrier), made in _configure
         self._cpu_seen: dict[str, tuple[int, int]] = {}  # (main thread, whole process) CPU ticks
         self.busy_extensions = 0  # times a silent process was found busy and given more time
         self.error_detected_ns: int | None = None  # CLOCK_MONOTONIC when the rig error was noticed       # processes that died or hung; nothing more is awaited from them
@@ -173,7 +167,7 @@ class Supervisor:
         launch = list(self.deployment.launch_of(name))   # e.g. ip netns exec HOST, or ssh HOST
         p = subprocess.Popen([*launch, sys.executable, "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
                              stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-                             preexec_fn=_die_with_parent)
+                             preexec_fn=die_with_parent)
         logf.close()
         self.procs[name] = p
         return p
@@ -240,6 +234,12 @@ class Supervisor:
         fmu = ensure_fmu()
         if time.monotonic() - t0 > 1.0:
             self._say(f"built the vehicle FMU in {time.monotonic() - t0:.1f} s: {fmu}")
+        if not self.opts.realtime:
+            # ticks as loopback datagrams when every lockstep process is on this host; through the
+            # (authenticated) control plane when a deployment puts any of them elsewhere
+            local = not self.deployment.leaves_loopback
+            if self.opts.lockstep_barrier == "udp" and local:
+                self.barrier = UdpBarrierServer()
         can_cfg = self._can_config()
         self.can_description = can_cfg.description
         self._say(f"CAN: {can_cfg.description}")
@@ -250,6 +250,8 @@ class Supervisor:
             seed=self.scenario.seed if self.opts.seed is None else self.opts.seed,
             safety=self.opts.safety, can=can_cfg,
             udp=self._udp_ports(), allow_network=self.deployment.leaves_loopback, wall_t0_ns=time.time_ns(),
+            lockstep_barrier=f"udp:{self.barrier.address}" if isinstance(self.barrier, UdpBarrierServer) else "",
+            lockstep_processes=() if self.opts.realtime else tuple(self.lockstep_names),
             # off loopback the control plane admits only sessions with this run's credentials
             zenoh_auth_file=str(write_credentials(self.run_dir / "zenoh.credentials"))
             if self.deployment.leaves_loopback else "",
@@ -384,25 +386,38 @@ class Supervisor:
 
     def _run_lockstep(self, max_frames: int) -> None:
         sent_total = self._sent_total
-        acks_q = self.cp.subscribe_queue("ack", "*")
-        time.sleep(0.1)
+        if self.barrier is None:
+            self.barrier = ZenohBarrierServer(self.cp)
+        barrier = self.barrier
         self.cp.put_json({"op": "start"}, "cmd")
+
+        def waiting() -> None:
+            self._drain_health()
+            self._check_alive()
+
+        try:
+            barrier.start(self.lockstep_names, ACK_TIMEOUT_S, waiting)
+        except TimeoutError as exc:
+            raise RigTimeoutError(str(exc)) from None
         for k in range(max_frames):
             if self._interrupted:
                 raise RigOperationError("interrupted by the user")
-            self.cp.put_json({"k": k, "t_ns": int(round(k * DT_S * 1e9)), "expect": self._expect()}, "tick")
+            barrier.tick({"k": k, "t_ns": int(round(k * DT_S * 1e9)), "expect": self._expect()})
             pending = set(self.lockstep_names)
             timeout = ACK_TIMEOUT_S if k < 10 else HANG_TIMEOUT_S
             t_tick = time.monotonic()
             deadline = t_tick + timeout
+            resend_at = t_tick + RESEND_S
             sampled = False
             while pending:
-                try:
-                    key, payload = acks_q.get(timeout=0.05)
-                except queue.Empty:
-                    self._drain_health()
-                    self._check_alive()
-                    if not sampled and time.monotonic() - t_tick > timeout / 2:
+                got = barrier.recv_ack(0.05)
+                if got is None:
+                    waiting()
+                    now = time.monotonic()
+                    if now > resend_at:   # a lost datagram (udp); the process answers a repeat without stepping
+                        barrier.resend(pending)
+                        resend_at = now + RESEND_S
+                    if not sampled and now - t_tick > timeout / 2:
                         # a slow tick: note the CPU time now, so that the deadline can tell busy from stuck
                         sampled = True
                         for n in pending:
@@ -416,10 +431,13 @@ class Supervisor:
                         raise RigTimeoutError(f"process {', '.join(sorted(pending))} did not acknowledge lockstep "
                                               f"tick {k} within {timeout:g} s: {self._hang_reason(pending)}")
                     continue
-                ack = json.loads(payload)
-                src = key_source(key)
+                src, ack = got
                 if ack.get("k") != k:
+                    if src not in pending and isinstance(ack.get("k"), int) and ack["k"] < k:
+                        continue   # the repeat of an acknowledgement that had arrived after all
                     raise RigOperationError(f"{src} acknowledged tick {ack.get('k')} while tick {k} ran")
+                if src not in pending:
+                    continue       # the same acknowledgement twice (a tick sent again)
                 pending.discard(src)
                 for msg, n in ack.get("sent", {}).items():
                     sent_total[msg] = n
@@ -587,6 +605,8 @@ class Supervisor:
             except Exception as exc:  # noqa: BLE001 - shutdown must go on
                 self.error = self.error or f"stopping the processes failed: {exc}"
             self._terminate_all()
+            if self.barrier is not None:
+                self.barrier.close()
             if self.cp is not None:
                 self.cp.close()
             (self.run_dir / "zenoh.credentials").unlink(missing_ok=True)   # good for this run only

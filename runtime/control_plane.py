@@ -140,9 +140,16 @@ def key_source(key: str) -> str:
     return key.rsplit("/", 1)[-1]
 
 
-def encode_records(records: list[tuple[str, int, bytes]]) -> bytes:
-    """Frame (topic, log_time_ns, json_bytes) records into one batch."""
+# A lockstep batch starts with a record of this (empty) topic whose time field is the tick k it
+# was made in: the recorder merges the processes' batches tick by tick (recorder.main).
+TICK_TOPIC = ""
+
+
+def encode_records(records: list[tuple[str, int, bytes]], tick: int | None = None) -> bytes:
+    """Frame (topic, log_time_ns, json_bytes) records into one batch (lockstep: led by ``tick``)."""
     out = bytearray()
+    if tick is not None:
+        out += _REC.pack(0, 0, tick)
     for topic, t_ns, data in records:
         tb = topic.encode()
         out += _REC.pack(len(tb), len(data), t_ns)

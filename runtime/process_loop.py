@@ -24,6 +24,7 @@ from typing import Protocol
 from runtime.clock import ClockStats, Ratekeeper
 from runtime.control_plane import ControlPlane, encode_records, open_session
 from runtime.errors import RigError, RigTimeoutError
+from runtime.lockstep_barrier import UdpBarrierMember, ZenohBarrierMember
 from runtime.run_config import RunConfig
 from runtime.scenario import Scenario
 
@@ -66,7 +67,12 @@ class RigProcess:
         self.clock_stats = ClockStats()
         self.cp = ControlPlane(open_session("client", cfg.zenoh_endpoint, cfg.allow_network, cfg.zenoh_auth_file or None), cfg.run_id)
         self._cmd = self.cp.subscribe_queue("cmd")
-        self._ticks = self.cp.subscribe_queue("tick")
+        # lockstep: ticks as loopback datagrams, or on the control plane (runtime.lockstep_barrier)
+        self._barrier = None
+        self._last_tick = -1
+        if cfg.time_mode == "lockstep":
+            self._barrier = (UdpBarrierMember(cfg.lockstep_barrier.removeprefix("udp:"), self.name)
+                             if cfg.lockstep_barrier.startswith("udp:") else ZenohBarrierMember(self.cp, self.name))
         self._last_op: str | None = None
         self._last_cmd: dict = {}
 
@@ -93,9 +99,10 @@ class RigProcess:
         self._records.append((topic, t_ns, json.dumps(data, separators=(",", ":")).encode()))
 
     # --- the loop ---------------------------------------------------------------------------------
-    def _flush_records(self) -> None:
+    def _flush_records(self, tick: int | None = None) -> None:
+        """The records so far as one batch; lockstep batches say their tick (the recorder merges by it)."""
         if self._records:
-            self.cp.put_bytes(encode_records(self._records), "rec", self.name)
+            self.cp.put_bytes(encode_records(self._records, tick), "rec", self.name)
             self.records_published += len(self._records)
             self._records = []
 
@@ -147,12 +154,15 @@ class RigProcess:
             status = 2
         finally:
             try:
-                self._flush_records()
+                # after the last tick (lockstep: as the tick after it, so that it is merged last)
+                self._flush_records(None if self._barrier is None else self._last_tick + 1)
                 self.cp.put_json({"sent": self.sent, "records": self.records_published,
                                   "clock": self.clock_stats.summary(), **self.report()}, "report", self.name)
                 self._health("stopped" if status == 0 else "error")
             finally:
                 self.close()
+                if self._barrier is not None:
+                    self._barrier.close()
                 time.sleep(0.05)  # let Zenoh hand the last samples to the router
                 self.cp.close()
         return status
@@ -201,22 +211,21 @@ class RigProcess:
         while not self.stop_requested:
             if self._poll_cmd() in ("stop", "halt"):
                 return
-            try:
-                _key, payload = self._ticks.get(timeout=0.2)
-            except queue.Empty:
+            tick = self._barrier.next_tick(0.2)
+            if tick is None:
                 if time.monotonic() - last_tick > SUPERVISOR_TIMEOUT_S or not self._supervisor_alive():
                     raise RigTimeoutError(f"{self.name}: no lockstep tick for {SUPERVISOR_TIMEOUT_S} s")
                 continue
             last_tick = time.monotonic()
-            tick = json.loads(payload)
             k = int(tick["k"])
             self._wait_inputs(tick.get("expect", {}).get(self.name, {}))
             self._end_of_inputs(k)
             status = self.step(k, k * self.dt_s, 1)
             self._pump(k)
             self.clock_stats.frames += 1
-            self._flush_records()
-            self.cp.put_json({"k": k, "sent": self.sent, "status": status}, "ack", self.name)
+            self._flush_records(k)
+            self._last_tick = k
+            self._barrier.ack({"k": k, "sent": self.sent, "status": status})
 
     def _end_of_inputs(self, frame: int) -> None:
         """The frame's inputs are in: let each link age its messages (E2E NO_NEW_DATA, staleness)."""

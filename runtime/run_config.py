@@ -35,6 +35,8 @@ class RunConfig:
     options: dict = field(default_factory=dict)
     allow_network: bool = False  # a deployment puts processes off loopback (--allow-network)
     zenoh_auth_file: str = ""    # off loopback: the run's control-plane credentials (user:password, 0600)
+    lockstep_barrier: str = ""   # lockstep ticks: "udp:HOST:PORT" (the supervisor's barrier socket), "" on Zenoh
+    lockstep_processes: tuple[str, ...] = ()   # lockstep: the processes whose record batches the recorder merges by tick
 
     def __post_init__(self) -> None:
         if self.time_mode not in TIME_MODES:
@@ -51,4 +53,5 @@ class RunConfig:
     def read(cls, path: Path) -> "RunConfig":
         d = json.loads(Path(path).read_text())
         d["can"] = CanConfig(**d["can"])
+        d["lockstep_processes"] = tuple(d.get("lockstep_processes", ()))
         return cls(**d)

@@ -24,19 +24,87 @@ _INTERFRAME_SPACE_BITS = 3
 _TAIL_BITS = 10  # CRC delimiter, ACK slot, ACK delimiter, 7 bits end of frame
 
 
+def _crc15_bit(crc: int, bit: int) -> int:
+    feedback = bit ^ ((crc >> 14) & 1)
+    crc = (crc << 1) & 0x7FFF
+    return crc ^ _CRC15_POLY if feedback else crc
+
+
 def crc15_can(bits: Sequence[int]) -> int:
     """CAN CRC-15 (poly 0x4599, init 0) over a sequence of bits, first bit first."""
     crc = 0
     for bit in bits:
-        feedback = bit ^ ((crc >> 14) & 1)
-        crc = (crc << 1) & 0x7FFF
-        if feedback:
-            crc ^= _CRC15_POLY
+        crc = _crc15_bit(crc, bit)
     return crc
 
 
-def _bits_of(value: int, width: int) -> list[int]:
-    return [(value >> (width - 1 - i)) & 1 for i in range(width)]
+# The bus server counts the bits of every frame it carries; bit by bit in Python that was about
+# 180 us of its 560 us per lockstep tick. Both the CRC and the stuffing are state machines, so they
+# advance a byte at a time through tables made once here (the bit-by-bit forms above and in the
+# tests are the reference they are checked against).
+def _crc15_byte_table() -> list[int]:
+    table = []
+    for byte in range(256):
+        crc = 0
+        for i in range(8):
+            crc = _crc15_bit(crc, (byte >> (7 - i)) & 1)
+        table.append(crc)
+    return table
+
+
+_CRC15_TABLE = _crc15_byte_table()
+
+# Stuffing state: 0 before the first bit, else 2 * run_length + last bit with run_length 1..4 (a
+# fifth equal bit is followed by a stuff bit, which starts a run of one of the complement).
+_STUFF_STATES = 10
+
+
+def _stuff_bit(state: int, bit: int) -> tuple[int, int]:
+    """(next state, stuff bits added) after one bit."""
+    run_len, last = divmod(state, 2)
+    run_len = run_len + 1 if state and bit == last else 1
+    if run_len == 5:
+        return 2 * 1 + (1 - bit), 1
+    return 2 * run_len + bit, 0
+
+
+def _stuff_byte_table() -> list[tuple[int, int]]:
+    table = []
+    for state in range(_STUFF_STATES):
+        for byte in range(256):
+            st, added = state, 0
+            for i in range(8):
+                st, a = _stuff_bit(st, (byte >> (7 - i)) & 1)
+                added += a
+            table.append((st, added))
+    return table
+
+
+_STUFF_TABLE = _stuff_byte_table()
+
+
+def _crc15_of(value: int, nbits: int) -> int:
+    """CRC-15 over the ``nbits`` low bits of ``value``, most significant first."""
+    crc = 0
+    lead = nbits % 8
+    for i in range(lead):
+        crc = _crc15_bit(crc, (value >> (nbits - 1 - i)) & 1)
+    for byte in (value & ((1 << (nbits - lead)) - 1)).to_bytes((nbits - lead) // 8, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC15_TABLE[((crc >> 7) ^ byte) & 0xFF]
+    return crc
+
+
+def _stuff_count(value: int, nbits: int) -> int:
+    """Stuff bits that the ``nbits`` low bits of ``value`` (most significant first) need."""
+    state = stuffed = 0
+    lead = nbits % 8
+    for i in range(lead):
+        state, a = _stuff_bit(state, (value >> (nbits - 1 - i)) & 1)
+        stuffed += a
+    for byte in (value & ((1 << (nbits - lead)) - 1)).to_bytes((nbits - lead) // 8, "big"):
+        state, a = _STUFF_TABLE[state * 256 + byte]
+        stuffed += a
+    return stuffed
 
 
 def can_frame_bit_bounds(dlc: int) -> tuple[int, int]:
@@ -60,31 +128,24 @@ def can_frame_bit_count(can_id: int, data: bytes | bytearray, is_extended_id: bo
     dlc = len(data)
     if dlc > 8:
         raise ValueError(f"classic CAN carries at most 8 data bytes, got {dlc}")
+    # the bit stream as one integer: SOF (0), arbitration, control, data, most significant first
     if is_extended_id:
         if not 0 <= can_id <= 0x1FFFFFFF:
             raise ValueError(f"extended id 0x{can_id:X} out of range")
-        bits = [0] + _bits_of(can_id >> 18, 11) + [1, 1] + _bits_of(can_id & 0x3FFFF, 18) + [0, 0, 0]
+        # base id, SRR 1, IDE 1, extension, RTR 0, r1 0, r0 0
+        head, nbits = ((can_id >> 18) << 23) | (0b11 << 21) | ((can_id & 0x3FFFF) << 3), 1 + 11 + 2 + 18 + 3
     else:
         if not 0 <= can_id <= 0x7FF:
             raise ValueError(f"standard id 0x{can_id:X} out of range")
-        bits = [0] + _bits_of(can_id, 11) + [0, 0, 0]
-    bits += _bits_of(dlc, 4)
-    for byte in data:
-        bits += _bits_of(byte, 8)
-    bits += _bits_of(crc15_can(bits), 15)
-    stuff = 0
-    run_bit = -1
-    run_len = 0
-    for bit in bits:
-        if bit == run_bit:
-            run_len += 1
-        else:
-            run_bit, run_len = bit, 1
-        if run_len == 5:
-            # the stuff bit is the complement and starts the next run
-            stuff += 1
-            run_bit, run_len = 1 - bit, 1
-    total = len(bits) + stuff + _TAIL_BITS
+        head, nbits = can_id << 3, 1 + 11 + 3   # base id, RTR 0, IDE 0, r0 0
+    value = (head << 4) | dlc
+    nbits += 4
+    if dlc:
+        value = (value << (8 * dlc)) | int.from_bytes(data, "big")
+        nbits += 8 * dlc
+    value = (value << 15) | _crc15_of(value, nbits)
+    nbits += 15
+    total = nbits + _stuff_count(value, nbits) + _TAIL_BITS
     if include_interframe_space:
         total += _INTERFRAME_SPACE_BITS
     return total

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.special import ndtri
 
 __all__ = ["GilbertElliott", "JITTER_KINDS", "Jitter", "MAX_DELAY_S", "check_number", "check_probability",
            "parse_floats"]
@@ -130,6 +129,9 @@ class Jitter:
             lo, hi = self.params
             return lo + (hi - lo) * u
         if self.kind == "normal":
+            # imported here: scipy.special costs every rig process ~0.25 s of start-up, and only
+            # normal jitter needs it
+            from scipy.special import ndtri
             return self.params[0] * ndtri(u)        # u == 0 gives -inf, clipped to zero delay later
         if self.kind == "exponential":
             return -self.params[0] * np.log1p(-u)

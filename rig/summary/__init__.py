@@ -73,6 +73,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "e2e": checks["e2e"],
         "saturated": checks["saturated"],
         "foreign": checks["foreign"],
+        "lockstep_barrier": _barrier(sup),
         "watchdogs": {n: r["watchdog"] for n, r in reports.items() if "watchdog" in r},
         "totals": checks["totals"],
         "recorder": recorder,
@@ -80,3 +81,12 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "vve": vve_part,
         "ecu": reports.get("ecu", {}).get("findings", {}),
     }
+
+
+def _barrier(sup) -> dict | None:
+    """Lockstep: what carried the ticks (runtime.lockstep_barrier), datagrams dropped as not from
+    a member, ticks sent again after a loss."""
+    b = getattr(sup, "barrier", None)
+    if b is None:
+        return None
+    return {"carrier": b.kind, "foreign_datagrams": b.foreign, "ticks_resent": b.resent}

@@ -147,6 +147,10 @@ def _checks(s: dict) -> list[str]:
     foreign = {k: v for k, v in (s.get("foreign") or {}).items() if v}
     if foreign:
         lines.append("  not from the peer (dropped): " + ", ".join(f"{k} {v}" for k, v in foreign.items()))
+    barrier = s.get("lockstep_barrier") or {}
+    if barrier.get("foreign_datagrams") or barrier.get("ticks_resent"):
+        lines.append(f"  lockstep barrier ({barrier['carrier']}): {barrier['foreign_datagrams']} datagrams not from a "
+                     f"member (dropped), {barrier['ticks_resent']} ticks sent again")
     for proc, wd in (s.get("watchdogs") or {}).items():
         if wd.get("safe_state_entries"):
             lines.append(f"  watchdog {proc}: safe state entered {wd['safe_state_entries']} times "

@@ -41,3 +41,47 @@ def test_records_go_to_mcap_channels_and_can_frames_to_candump(tmp_path):
     logged = list(can.CanutilsLogReader(tmp_path / "can.log"))
     assert [bytes(m.data) for m in logged] == [bytes(m.data) for m in frames]
     assert all(m.arbitration_id == 0x101 for m in logged)
+
+
+def _file_order(path):
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time) for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+def _tick_batch(source: str, k: int) -> bytes:
+    return encode_records([(f"/telemetry/{source}", k * 10_000_000, json.dumps({"k": k}).encode())], tick=k)
+
+
+def test_lockstep_batches_are_written_tick_by_tick_whatever_order_they_arrive_in(tmp_path):
+    """The processes' batches come in no fixed order across processes (the ticks go on the lockstep
+    barrier, the batches on Zenoh): the file is the same for any arrival order."""
+    names = ("world", "ecu", "plant")
+    orders = {
+        "in_order": [(n, k) for k in range(6) for n in names],
+        "plant_ahead": [("plant", 0), ("plant", 1), ("world", 0), ("ecu", 0), ("plant", 2), ("ecu", 1),
+                        ("world", 1), ("world", 2), ("ecu", 2), ("plant", 3), ("ecu", 3), ("world", 3),
+                        ("world", 4), ("plant", 4), ("ecu", 4), ("ecu", 5), ("plant", 5), ("world", 5)],
+    }
+    files = {}
+    for label, order in orders.items():
+        (tmp_path / label).mkdir()
+        rec = McapRecorder(tmp_path / label, lockstep_processes=names)
+        for source, k in order:
+            rec.add_batch(source, _tick_batch(source, k))
+        rec.close()
+        assert rec.batches_merged_early == 0 and rec.records_in == rec.records_written == 18
+        files[label] = _file_order(tmp_path / label / "run.mcap")
+    assert files["in_order"] == files["plant_ahead"]
+    assert files["in_order"] == [(f"/telemetry/{n}", k * 10_000_000) for k in range(6) for n in names]
+
+
+def test_a_quiet_process_holds_the_merge_back_only_for_its_window(tmp_path):
+    rec = McapRecorder(tmp_path, lockstep_processes=("world", "ecu"))
+    window = McapRecorder.MERGE_WINDOW_TICKS
+    for k in range(window + 10):   # the ECU never sends a batch
+        rec.add_batch("world", _tick_batch("world", k))
+    assert rec.records_written == 9 and rec.batches_merged_early == 9
+    rec.add_batch("ecu", b"")      # an untagged batch (real time): written at once, merges nothing
+    rec.close()                    # the rest, in tick order
+    assert rec.records_written == window + 10
+    assert [t for _, t in _file_order(tmp_path / "run.mcap")] == [k * 10_000_000 for k in range(window + 10)]

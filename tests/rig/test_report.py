@@ -497,7 +497,12 @@ def test_a_recording_cut_in_half_still_reports(fars145_safe, rig, tmp_path):
     run.mkdir()
     shutil.copy(fars145_safe.out / "config.json", run / "config.json")
     data = (fars145_safe.out / "run.mcap").read_bytes()
-    (run / "run.mcap").write_bytes(data[: len(data) // 2])   # no summary.json: a run that did not finish
+    # cut in the middle of the last chunk (chunks close every 2 s of wall time or 4 MiB, so on a fast
+    # run half the bytes may not hold one whole chunk): no summary.json, a run that did not finish
+    from mcap.reader import make_reader
+    with open(fars145_safe.out / "run.mcap", "rb") as f:
+        last = max(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    (run / "run.mcap").write_bytes(data[: last.chunk_start_offset + last.chunk_length // 2])
     p, _ = _rig_report(rig, run)
     assert p.returncode == 0, _explain(p)
     assert "recording ends early" in p.stdout
@@ -507,8 +512,8 @@ def test_a_recording_cut_in_half_still_reports(fars145_safe, rig, tmp_path):
     r = json.loads((out / "report.json").read_text())
     assert r["recording"]["complete"] is False
     full = sum(fars145_safe.summary["recorder"]["per_topic"].values())
-    assert 0.3 * full < r["recording"]["messages"] < 0.7 * full
-    assert 3.0 < r["recording"]["t_end_s"] < fars145_safe.summary["sim_time_s"] - 3.0
+    assert 0.05 * full < r["recording"]["messages"] < full   # the whole chunks before the cut
+    assert 0.5 < r["recording"]["t_end_s"] < fars145_safe.summary["sim_time_s"] - 0.1
     assert r["moments"][-1]["t_s"] == pytest.approx(r["recording"]["t_end_s"], abs=0.011)
     page = (out / "report.html").read_text()
     assert "VERDICT: UNKNOWN" in page and "ENDS EARLY" in page
