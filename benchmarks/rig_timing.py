@@ -1,9 +1,13 @@
 """Lockstep real-time factor and real-time deadline misses of `rig up`, measured by running it.
 
     python benchmarks/rig_timing.py [--scenario fars145] [--lockstep-runs 3] [--realtime-runs 2]
+                                    [--barriers udp,zenoh]
 
-Prints, per run, the real-time factor (simulated / wall time of the run phase) and, in real
-time, each process's deadline misses, miss rate and lateness (median, p99, max).
+Prints, per run, the real-time factor (simulated / wall time of the run phase) and the time
+outside it (start-up and shutdown) and, in real time, each process's deadline misses, miss rate
+and lateness (median, p99, max). With two barriers (``rig up --lockstep-barrier``) the lockstep
+runs alternate between them, so that the machine's load falls on both alike, and the ratio of
+their median real-time factors is printed.
 """
 from __future__ import annotations
 
@@ -31,16 +35,29 @@ def main() -> int:
     ap.add_argument("--scenario", default="fars145")
     ap.add_argument("--lockstep-runs", type=int, default=3)
     ap.add_argument("--realtime-runs", type=int, default=2)
+    ap.add_argument("--barriers", default="udp", help="lockstep barriers to compare, comma-separated (udp, zenoh)")
     args = ap.parse_args()
+    barriers = [b for b in args.barriers.split(",") if b]
     tmp = Path(tempfile.mkdtemp(prefix="rig_timing_"))
-    rtf = []
+    rtf: dict[str, list[float]] = {b: [] for b in barriers}
+    outside: dict[str, list[float]] = {b: [] for b in barriers}
     for i in range(args.lockstep_runs):
-        s = rig_up(tmp / f"lockstep{i}", "--scenario", args.scenario)
-        rtf.append(s["realtime_factor"])
-        print(f"lockstep run {i}: verdict {s['verdict']}, simulated {s['sim_time_s']:.2f} s in "
-              f"{s['run_wall_time_s']:.2f} s, real-time factor {s['realtime_factor']:.2f}", flush=True)
-    if rtf:
-        print(f"lockstep real-time factor: median {statistics.median(rtf):.2f} (min {min(rtf):.2f}, max {max(rtf):.2f})")
+        for b in barriers:
+            s = rig_up(tmp / f"lockstep_{b}{i}", "--scenario", args.scenario, "--lockstep-barrier", b)
+            rtf[b].append(s["realtime_factor"])
+            outside[b].append(s["total_wall_time_s"] - s["run_wall_time_s"])
+            print(f"lockstep run {i} ({b} barrier): verdict {s['verdict']}, simulated {s['sim_time_s']:.2f} s in "
+                  f"{s['run_wall_time_s']:.2f} s, real-time factor {s['realtime_factor']:.2f}; start-up and "
+                  f"shutdown {outside[b][-1]:.2f} s", flush=True)
+    for b in barriers:
+        if rtf[b]:
+            print(f"lockstep real-time factor ({b} barrier): median {statistics.median(rtf[b]):.2f} "
+                  f"(min {min(rtf[b]):.2f}, max {max(rtf[b]):.2f}); outside the run phase: median "
+                  f"{statistics.median(outside[b]):.2f} s")
+    if len(barriers) == 2 and all(rtf[b] for b in barriers):
+        a, z = barriers
+        print(f"ratio of median real-time factors, {a} / {z}: "
+              f"{statistics.median(rtf[a]) / statistics.median(rtf[z]):.2f}")
     frames = misses = 0
     for i in range(args.realtime_runs):
         s = rig_up(tmp / f"realtime{i}", "--scenario", args.scenario, "--realtime")
