@@ -7,7 +7,9 @@ Prints, per run, the real-time factor (simulated / wall time of the run phase) a
 outside it (start-up and shutdown) and, in real time, each process's deadline misses, miss rate
 and lateness (median, p99, max). With two barriers (``rig up --lockstep-barrier``) the lockstep
 runs alternate between them, so that the machine's load falls on both alike, and the ratio of
-their median real-time factors is printed. Each real-time run has a bare 100 Hz loop (the same
+their median real-time factors is printed. The processes' own CPU time per frame in ``step()``
+(each process's report) gives the compute limit the run is measured against, from the same runs.
+Each real-time run has a bare 100 Hz loop (the same
 clock code, no work) beside it, and the rig's miss rate is printed against the loop's.
 """
 from __future__ import annotations
@@ -66,11 +68,13 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="rig_timing_"))
     rtf: dict[str, list[float]] = {b: [] for b in barriers}
     outside: dict[str, list[float]] = {b: [] for b in barriers}
+    step_us: dict[str, list[dict]] = {b: [] for b in barriers}
     for i in range(args.lockstep_runs):
         for b in barriers:
             s = rig_up(tmp / f"lockstep_{b}{i}", "--scenario", args.scenario, "--lockstep-barrier", b)
             rtf[b].append(s["realtime_factor"])
             outside[b].append(s["total_wall_time_s"] - s["run_wall_time_s"])
+            step_us[b].append({p: c.get("step_cpu_time_us") for p, c in s["clocks"].items()})
             print(f"lockstep run {i} ({b} barrier): verdict {s['verdict']}, simulated {s['sim_time_s']:.2f} s in "
                   f"{s['run_wall_time_s']:.2f} s, real-time factor {s['realtime_factor']:.2f}; start-up and "
                   f"shutdown {outside[b][-1]:.2f} s", flush=True)
@@ -79,6 +83,18 @@ def main() -> int:
             print(f"lockstep real-time factor ({b} barrier): median {statistics.median(rtf[b]):.2f} "
                   f"(min {min(rtf[b]):.2f}, max {max(rtf[b]):.2f}); outside the run phase: median "
                   f"{statistics.median(outside[b]):.2f} s")
+    for b in barriers:
+        runs = [r for r in step_us[b] if r and all(v is not None for v in r.values())]
+        if not runs or not rtf[b]:
+            continue
+        per = {p: statistics.median(r[p] for r in runs) for p in runs[0]}
+        total_ms = sum(per.values()) / 1000
+        limit = 10.0 / total_ms
+        print(f"the processes' own work per 10 ms frame ({b} barrier; CPU in step(), the sends it makes "
+              f"included, medians over runs): " + ", ".join(f"{p} {v:.0f} us" for p, v in sorted(per.items()))
+              + f"; {total_ms:.2f} ms in all: a one-core limit of {limit:.1f}x real time (two cores, the "
+              f"processes side by side: {10.0 / (max(per.values()) / 1000):.1f}x); the lockstep run reaches "
+              f"{statistics.median(rtf[b]) / limit:.2f} of the one-core limit")
     if len(barriers) == 2 and all(rtf[b] for b in barriers):
         a, z = barriers
         print(f"ratio of median real-time factors, {a} / {z}: "

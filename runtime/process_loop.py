@@ -65,6 +65,7 @@ class RigProcess:
         self.records_published = 0
         self.stop_requested = False
         self.clock_stats = ClockStats()
+        self.step_cpu_s = 0.0   # CPU time of the main thread in step(): the frame's work and the sends it makes
         self.cp = ControlPlane(open_session("client", cfg.zenoh_endpoint, cfg.allow_network, cfg.zenoh_auth_file or None), cfg.run_id)
         self._cmd = self.cp.subscribe_queue("cmd")
         # lockstep: ticks as loopback datagrams, or on the control plane (runtime.lockstep_barrier)
@@ -157,7 +158,8 @@ class RigProcess:
                 # after the last tick (lockstep: as the tick after it, so that it is merged last)
                 self._flush_records(None if self._barrier is None else self._last_tick + 1)
                 self.cp.put_json({"sent": self.sent, "records": self.records_published,
-                                  "clock": self.clock_stats.summary(), **self.report()}, "report", self.name)
+                                  "clock": {**self.clock_stats.summary(), **self._step_cpu()}, **self.report()},
+                                 "report", self.name)
                 self._health("stopped" if status == 0 else "error")
             finally:
                 self.close()
@@ -166,6 +168,11 @@ class RigProcess:
                 time.sleep(0.05)  # let Zenoh hand the last samples to the router
                 self.cp.close()
         return status
+
+    def _step_cpu(self) -> dict:
+        """Mean CPU time per frame in step() (``*_time_us``: machine time, left out of repeat checks)."""
+        n = self.clock_stats.frames
+        return {"step_cpu_time_us": round(1e6 * self.step_cpu_s / n, 1) if n else None}
 
     def _finish_inputs(self) -> None:
         """Take in what the peers sent before they stopped, so that the counts add up.
@@ -220,7 +227,9 @@ class RigProcess:
             k = int(tick["k"])
             self._wait_inputs(tick.get("expect", {}).get(self.name, {}))
             self._end_of_inputs(k)
+            c0 = time.thread_time()
             status = self.step(k, k * self.dt_s, 1)
+            self.step_cpu_s += time.thread_time() - c0
             self._pump(k)
             self.clock_stats.frames += 1
             self._flush_records(k)
@@ -262,7 +271,9 @@ class RigProcess:
             for reader in self.readers:
                 reader.drain()
             self._end_of_inputs(frame)
+            c0 = time.thread_time()
             status = self.step(frame, frame * self.dt_s, elapsed)
+            self.step_cpu_s += time.thread_time() - c0
             self._pump(frame)
             self._flush_records()
             # every 10 frames' worth of time: a late process skips frames, and one that runs at half
