@@ -54,6 +54,7 @@ class InputReader(Protocol):
 
 class RigProcess:
     name = "process"
+    step_cpu_s = 0.0   # CPU time of the main thread in step(): the frame's work and the sends it makes
 
     def __init__(self, cfg: RunConfig) -> None:
         self.cfg = cfg
@@ -65,7 +66,6 @@ class RigProcess:
         self.records_published = 0
         self.stop_requested = False
         self.clock_stats = ClockStats()
-        self.step_cpu_s = 0.0   # CPU time of the main thread in step(): the frame's work and the sends it makes
         self.cp = ControlPlane(open_session("client", cfg.zenoh_endpoint, cfg.allow_network, cfg.zenoh_auth_file or None), cfg.run_id)
         self._cmd = self.cp.subscribe_queue("cmd")
         # lockstep: ticks as loopback datagrams, or on the control plane (runtime.lockstep_barrier)
