@@ -195,9 +195,6 @@ class FoxgloveScene:
         self._actor_index: dict[int, int] = {}
         self._actor_scene = SceneUpdate()
         self._pending: tuple[int, list[dict]] | None = None   # (t_ns, actors) waiting for /telemetry/world
-        # complete ticks waiting for the ego pose stream to pass them (_ego_before must be final)
-        self._parked: deque[tuple[int, list[dict], dict | None]] = deque()
-        self.scenes_unparked_early = 0   # scenes emitted before the poses passed them (MAX_PARKED exceeded)
         self._min: tuple[float, int, float, tuple, tuple] | None = None  # (d, vru, t_s, p_ego, p_vru)
         self._min_bytes: bytes | None = None
         self._near_line: SceneUpdate | None = None
@@ -317,7 +314,7 @@ class FoxgloveScene:
         if self._ego and self._ego[-1][0] == t_ns:
             return []   # one pose per tick (--rate-scale sends the same state N times a tick)
         d = json.loads(data)
-        return self._ego_pose(t_ns, float(d["x_m"]), float(d["y_m"]), float(d["yaw_rad"])) + self._release()
+        return self._ego_pose(t_ns, float(d["x_m"]), float(d["y_m"]), float(d["yaw_rad"]))
 
     def _ego_before(self, t_ns: int):
         """The ego pose the world used at tick ``t_ns``: the latest one sent before it (else the first)."""
@@ -347,47 +344,11 @@ class FoxgloveScene:
                 continue
             if math.isfinite(d):
                 dist[int(vid)] = d
-        return self._park(dist)
+        return self._emit_scene(dist)
 
     def flush(self) -> list[tuple[str, int, bytes]]:
-        """The pending tick, without new distance figures (called after every batch), parked; and
-        the parked scenes that the ego poses have passed."""
-        return [] if self._pending is None else self._park(None)
-
-    def finish(self) -> list[tuple[str, int, bytes]]:
-        """At the end of the recording (every record is in): every parked scene."""
-        out = self.flush()
-        while self._parked:
-            out += self._emit_parked(ordered=True)
-        return out
-
-    # Which ego pose a tick's scene shows must not depend on whether the plant's record batch or
-    # the world's reached the recorder first (they come from two processes, and with the lockstep
-    # barrier off the control plane nothing orders them): a complete tick waits, parked, until a
-    # pose at or after its time has come, so that the latest pose before it is final. A run
-    # without poses (or a stalled plant) emits the oldest once MAX_PARKED are waiting.
-    MAX_PARKED = 200
-
-    def _park(self, dist: dict[int, float] | None) -> list[tuple[str, int, bytes]]:
-        t_ns, actors = self._pending
-        self._pending = None
-        self._parked.append((t_ns, actors, dist))
-        out = self._release()
-        while len(self._parked) > self.MAX_PARKED:
-            out += self._emit_parked(ordered=False)
-        return out
-
-    def _release(self) -> list[tuple[str, int, bytes]]:
-        out = []
-        while self._parked and self._ego and self._ego[-1][0] >= self._parked[0][0]:
-            out += self._emit_parked(ordered=True)
-        return out
-
-    def _emit_parked(self, ordered: bool) -> list[tuple[str, int, bytes]]:
-        t_ns, actors, dist = self._parked.popleft()
-        self.scenes_unparked_early += not ordered
-        self._pending = (t_ns, actors)
-        return self._emit_scene(dist)
+        """The pending tick's scene, without new distance figures (called after every batch)."""
+        return [] if self._pending is None else self._emit_scene(None)
 
     def _rebuild(self, actors: list[dict]) -> None:
         u = SceneUpdate()

@@ -265,15 +265,12 @@ class McapRecorder:
                 "busy_s": round(self.busy_s, 6), "cpu_s": round(self.cpu_s, 6),
                 "cpu_us_per_record_in": round(1e6 * self.cpu_s / self.records_in, 2) if self.records_in else None,
                 "foxglove": {"enabled": self._fox is not None, "written": dict(fox),
-                             "scenes_unparked_early": getattr(self._fox, "scenes_unparked_early", 0),
                              "unconvertible": dict(self.foxglove_unconvertible)}}
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
             self._merge_flush()   # the ticks still waiting for a process that ended
-            if self._fox is not None:
-                self._derive(self._fox.finish, "/world/actors")   # the scenes still waiting for a pose
             self._w.finish()
             self._f.close()
             if self._chunk_index_spool is not None:

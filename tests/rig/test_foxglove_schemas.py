@@ -105,17 +105,21 @@ def _ped(k: int) -> tuple[float, float, float]:
     return -5.0 + 0.01 * k, 0.0, 0.0
 
 
-def _write_scene_run(run_dir: Path, ticks: int = 60, bad: bool = False, world_first: bool = False) -> McapRecorder:
+def _write_scene_run(run_dir: Path, ticks: int = 60, bad: bool = False, world_first: bool = False,
+                     lockstep: bool = False) -> McapRecorder:
     """EgoState from the ECU each tick; the world's actors and its distances, computed from the ego
     pose sent one tick before (as the world does); VVE fixes every 10 ticks. ``bad``: also records
     the converter cannot read. ``world_first``: each tick's world batch reaches the recorder before
-    the ECU's (two processes: nothing orders them)."""
-    rec = McapRecorder(run_dir, wall_t0_ns=T0_NS, foxglove=FoxgloveScene(SCENARIO, VVE, T0_NS))
+    the ECU's (two processes: nothing orders them). ``lockstep``: the batches carry their tick and
+    the recorder merges them, as in a lockstep run."""
+    rec = McapRecorder(run_dir, wall_t0_ns=T0_NS, foxglove=FoxgloveScene(SCENARIO, VVE, T0_NS),
+                       lockstep_processes=("world", "ecu") if lockstep else ())
+    tick = (lambda k: k) if lockstep else (lambda k: None)
     for k in range(ticks):
         t = k * TICK_NS
         x, y, yaw = _ego(k)
         ego_batch = encode_records([("/udp/EgoState", t, json.dumps(
-            {"x_m": x, "y_m": y, "yaw_rad": yaw, "speed_mps": 10.0}).encode())])
+            {"x_m": x, "y_m": y, "yaw_rad": yaw, "speed_mps": 10.0}).encode())], tick(k))
         if not world_first:
             rec.add_batch("ecu", ego_batch)
         px, py, pyaw = _ped(k)
@@ -133,7 +137,7 @@ def _write_scene_run(run_dir: Path, ticks: int = 60, bad: bool = False, world_fi
         if bad and k == 30:
             world += [("/world/actors", t, b"not json"), ("/udp/EgoState", t + 1, b'{"x_m": 1.0}'),
                       ("/world/gnss_fix", t, json.dumps({"lat_deg": float("nan"), "lon_deg": 11.0}).encode())]
-        rec.add_batch("world", encode_records(world))
+        rec.add_batch("world", encode_records(world, tick(k)))
         if world_first:
             rec.add_batch("ecu", ego_batch)
     rec.close()
@@ -142,14 +146,14 @@ def _write_scene_run(run_dir: Path, ticks: int = 60, bad: bool = False, world_fi
 
 def test_the_scene_does_not_depend_on_which_process_batch_comes_first(tmp_path):
     """A tick's scene shows the latest ego pose before it, whether the world's batch or the ECU's
-    reached the recorder first (the lockstep barrier does not order the record batches)."""
+    reached the recorder first: lockstep batches carry their tick and the recorder merges them (the
+    lockstep barrier does not order the record batches)."""
     for d in ("ecu_first", "world_first"):
         (tmp_path / d).mkdir()
-    _write_scene_run(tmp_path / "ecu_first")
-    rec = _write_scene_run(tmp_path / "world_first", world_first=True)
+    _write_scene_run(tmp_path / "ecu_first", lockstep=True)
+    _write_scene_run(tmp_path / "world_first", world_first=True, lockstep=True)
     a, b = (decode_foxglove(tmp_path / d / "run.mcap") for d in ("ecu_first", "world_first"))
     assert len(a["/foxglove/scene"]) == 60 and a["/foxglove/scene"] == b["/foxglove/scene"]
-    assert rec.report()["foxglove"]["scenes_unparked_early"] == 0
 
 
 def test_every_foxglove_channel_has_foxgloves_schema_and_every_message_decodes_with_it(tmp_path):
@@ -159,8 +163,7 @@ def test_every_foxglove_channel_has_foxgloves_schema_and_every_message_decodes_w
     counts = {t: len(v) for t, v in got.items()}
     assert counts == {"/foxglove/map": 1, "/foxglove/tf_static": 1, "/foxglove/tf": 60, "/foxglove/scene": 60,
                       "/foxglove/gnss_fix": 6}
-    assert rec.report()["foxglove"] == {"enabled": True, "written": counts, "scenes_unparked_early": 0,
-                                        "unconvertible": {}}
+    assert rec.report()["foxglove"] == {"enabled": True, "written": counts, "unconvertible": {}}
     assert sum(rec.per_topic.values()) == rec.records_written == 60 * 2 + 59 + 6 + sum(counts.values())
     # every message in wall-clock time; the simulated time is publish_time, and inside it
     for msgs in got.values():
