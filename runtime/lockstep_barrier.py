@@ -119,18 +119,15 @@ class ZenohBarrierServer:
 
     kind = "zenoh"
     foreign = resent = 0
-    address = "zenoh"
 
     def __init__(self, cp):
         self.cp = cp
         self._acks = cp.subscribe_queue("ack", "*")
-        self._last: dict = {}
 
     def start(self, names, timeout_s: float, on_wait) -> None:
         time.sleep(0.1)   # the processes' tick subscriptions reach the router
 
     def tick(self, tick: dict) -> None:
-        self._last = tick
         self.cp.put_json(tick, "tick")
 
     def resend(self, names) -> None:
@@ -159,8 +156,7 @@ class UdpBarrierMember:
         self.sock.bind((host, 0))
         self.sock.connect(self.server)   # the kernel then drops datagrams from any other address
         self._hello_at = 0.0
-        self._ticked = False
-        self._last_k: int | None = None
+        self._last_k: int | None = None   # the last tick acknowledged; None: says hello until the first
         self._last_ack = b""
 
     def next_tick(self, timeout_s: float) -> dict | None:
@@ -169,11 +165,11 @@ class UdpBarrierMember:
         deadline = time.monotonic() + timeout_s
         while True:
             now = time.monotonic()
-            if not self._ticked and now >= self._hello_at:
+            if self._last_k is None and now >= self._hello_at:
                 self.sock.send(_encode({"hello": self.name}))
                 self._hello_at = now + HELLO_EVERY_S
             wait = deadline - now
-            if not self._ticked:
+            if self._last_k is None:
                 wait = min(wait, max(0.0, self._hello_at - now))
             self.sock.settimeout(max(0.0, wait))
             try:
@@ -187,7 +183,6 @@ class UdpBarrierMember:
                 k = int(tick["k"])
             except (ValueError, KeyError, TypeError):
                 continue
-            self._ticked = True
             if self._last_k is not None and k <= self._last_k:
                 if k == self._last_k:
                     self.sock.send(self._last_ack)   # our acknowledgement was lost: again
