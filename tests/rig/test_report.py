@@ -496,13 +496,12 @@ def test_a_recording_cut_in_half_still_reports(fars145_safe, rig, tmp_path):
     run = tmp_path / "cut"
     run.mkdir()
     shutil.copy(fars145_safe.out / "config.json", run / "config.json")
-    data = (fars145_safe.out / "run.mcap").read_bytes()
-    # cut in the middle of the last chunk (chunks close every 2 s of wall time or 4 MiB, so on a fast
-    # run half the bytes may not hold one whole chunk): no summary.json, a run that did not finish
-    from mcap.reader import make_reader
-    with open(fars145_safe.out / "run.mcap", "rb") as f:
-        last = max(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
-    (run / "run.mcap").write_bytes(data[: last.chunk_start_offset + last.chunk_length // 2])
+    # The recorder closes a chunk every 2 s of wall time, so how much simulated time one chunk holds
+    # depends on how fast the machine ran (a slow CI run once left a last chunk of 0.09 s). The same
+    # messages written again in 32 KiB chunks make "cut in half" mean half the run on any machine.
+    rechunked = _rechunked(fars145_safe.out / "run.mcap", tmp_path / "rechunked.mcap", chunk_bytes=32 * 1024)
+    data = rechunked.read_bytes()
+    (run / "run.mcap").write_bytes(data[: len(data) // 2])   # no summary.json: a run that did not finish
     p, _ = _rig_report(rig, run)
     assert p.returncode == 0, _explain(p)
     assert "recording ends early" in p.stdout
@@ -517,6 +516,25 @@ def test_a_recording_cut_in_half_still_reports(fars145_safe, rig, tmp_path):
     assert r["moments"][-1]["t_s"] == pytest.approx(r["recording"]["t_end_s"], abs=0.011)
     page = (out / "report.html").read_text()
     assert "VERDICT: UNKNOWN" in page and "ENDS EARLY" in page
+
+
+def _rechunked(src: Path, dst: Path, chunk_bytes: int) -> Path:
+    """``src``'s schemas, channels and messages, in order, written to ``dst`` in ``chunk_bytes`` chunks."""
+    from mcap.writer import CompressionType, Writer
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        w = Writer(fout, chunk_size=chunk_bytes, compression=CompressionType.NONE)
+        w.start()
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, m in make_reader(fin).iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas.get(channel.schema_id, 0), channel.metadata)
+            w.add_message(channels[channel.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    return dst
 
 
 def _garbage(d: Path) -> Path:
