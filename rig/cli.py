@@ -233,7 +233,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def _add_learning_parsers(sub) -> None:
     # Not imported from ecu.learning.train (TASKS): that would load the environments for every rig command.
-    aliases = "grid, lane2, lane3, crosswalk, cartpole"
+    aliases = "grid, grid_report, lane2, lane3, crosswalk, cartpole"
     t = sub.add_parser("train", help="train a DQN/DDQN decision maker on a gymnasium task")
     t.add_argument("task", metavar="TASK", help=f"a gymnasium id or an alias ({aliases})")
     t.add_argument("--seed", type=int, required=True, help="seeds the nets, exploration, replay and the env")

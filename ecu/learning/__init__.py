@@ -6,6 +6,8 @@ Importing this package registers the environments (seed ch. 4 and 5, issue 6):
 id                             task                                        module
 =============================  ==========================================  ==========================
 ``vve-rig/UnicycleGrid-v0``    DQN grid world for the unicycle (fig. 4.3)  ``ecu.learning.unicycle_grid``
+``vve-rig/UnicycleGridReport-v0``  the report's: a moving obstacle, the    ``ecu.learning.unicycle_grid``
+                               distance state (figs. 4.11-4.13)
 ``vve-rig/LaneChange2-v0``     overtaking on a two-lane road (DDQN)        ``ecu.learning.lane_change``
 ``vve-rig/LaneChange3-v0``     overtaking on a three-lane road (DDQN)      ``ecu.learning.lane_change``
 ``vve-rig/CrosswalkBrake-v0``  emergency brake at a crosswalk (DDQN)       ``ecu.learning.crosswalk``
@@ -23,8 +25,13 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from ecu.learning.unicycle_grid import REPORT_LAYOUT
+
 ENV_IDS: dict[str, tuple[str, dict]] = {
     "vve-rig/UnicycleGrid-v0": ("ecu.learning.unicycle_grid:UnicycleGridEnv", {}),
+    "vve-rig/UnicycleGridReport-v0": ("ecu.learning.unicycle_grid:UnicycleGridEnv",
+                                      {"layout": REPORT_LAYOUT, "start_column": 0, "moving_obstacles": 1,
+                                       "observation": "distances", "max_moves": 60}),
     "vve-rig/LaneChange2-v0": ("ecu.learning.lane_change:LaneChangeEnv", {"n_lanes": 2}),
     "vve-rig/LaneChange3-v0": ("ecu.learning.lane_change:LaneChangeEnv", {"n_lanes": 3}),
     "vve-rig/CrosswalkBrake-v0": ("ecu.learning.crosswalk:CrosswalkBrakeEnv", {}),

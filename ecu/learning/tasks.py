@@ -6,6 +6,7 @@ from typing import Any
 # Short names for the rig's tasks; any other gymnasium id is used as it is.
 TASKS: dict[str, str] = {
     "grid": "vve-rig/UnicycleGrid-v0",
+    "grid_report": "vve-rig/UnicycleGridReport-v0",
     "lane2": "vve-rig/LaneChange2-v0",
     "lane3": "vve-rig/LaneChange3-v0",
     "crosswalk": "vve-rig/CrosswalkBrake-v0",
@@ -19,6 +20,8 @@ TASKS: dict[str, str] = {
 LAYER_KWARGS: dict[str, dict[bool, dict[str, Any]]] = {
     "vve-rig/UnicycleGrid-v0": {True: {"low_level": "clf_cbf", "barriers": True},
                                 False: {"low_level": "clf_cbf", "barriers": False}},
+    "vve-rig/UnicycleGridReport-v0": {True: {"low_level": "clf_cbf", "barriers": True},
+                                      False: {"low_level": "clf_cbf", "barriers": False}},
 }
 DEFAULT_LAYER_KWARGS: dict[bool, dict[str, Any]] = {True: {}, False: {"safety": False}}
 

@@ -19,9 +19,10 @@ Rewards: -1 per move; +25 instead when the move reaches the goal (terminated); -
 it would take the unicycle into an obstacle or the wall (collision, terminated).
 ``max_moves`` (100) truncates.
 
-Observation ``Box(0, 1, (8 + H W,), float32)``: [agent col / (W - 1), agent row / (H - 1),
-goal col / (W - 1), goal row / (H - 1), blocked north, south, west, east (obstacle or wall: 1),
-the obstacle map (H W cells, row-major from the top row, 1 = obstacle)].
+Observation (``observation`` = "map", the default) ``Box(0, 1, (8 + H W,), float32)``: [agent
+col / (W - 1), agent row / (H - 1), goal col / (W - 1), goal row / (H - 1), blocked north, south,
+west, east (obstacle or wall: 1), the obstacle map (H W cells, row-major from the top row,
+1 = obstacle)].
 
 Low level (``low_level``), the choice documented:
   * ``"exact"`` (default): a move puts the unicycle on the next cell's centre, heading in the
@@ -43,9 +44,33 @@ Low level (``low_level``), the choice documented:
     collides (-300) when its centre enters an obstacle cell or leaves the grid. The agent's
     cell is the one its centre is in after the move.
 
+The report's variant (sec. 4.3.1, figs. 4.3, 4.11-4.13), id ``vve-rig/UnicycleGridReport-v0``
+(alias ``grid_report``): :data:`REPORT_LAYOUT`, an open 10 x 5 grid with the goal on the right,
+the start drawn on the left edge (``start_column`` = 0), one moving obstacle
+(``moving_obstacles`` = 1) and the distance state (``observation`` = "distances"). The report
+leaves the obstacle's motion, the grid's size and the exact state open; the choices:
+  * A moving obstacle starts on a free cell at least 3 moves from the start and 2 from the goal,
+    and after each of the agent's moves takes one random-walk step: it stays or moves to a
+    neighbouring cell, uniformly among those that are in the grid, free, not the goal, not
+    another moving obstacle's and not the agent's (a VRU keeps out of the car's cell: as in the
+    report, a collision is the agent entering the obstacle's cell). The agent's move is judged
+    against the obstacle's cell before the obstacle steps.
+  * ``observation`` = "distances", ``Box(-1, 1, (10,))``: the goal's offset from the agent
+    (d col / (W - 1), d row / (H - 1)), the nearest moving obstacle's offset likewise, their
+    Manhattan distances / (W + H - 2), and blocked north, south, west, east (the wall or a static
+    obstacle). The report's "distance" is read as the offset vector: a scalar distance alone
+    does not say which way to go.
+With ``low_level`` = "clf_cbf" a moving obstacle's cell is a barrier like an obstacle cell for
+the move that starts while it is there.
+
 Info (every step): ``success`` (goal reached), ``collision``, ``blocked`` (this move, clf_cbf
 with barriers), ``moves``, ``cell`` (col, row), ``time_s`` (simulated time in clf_cbf, 0 in
-exact), ``min_h`` (least barrier value of the move, clf_cbf).
+exact), ``min_h`` (least barrier value of the move, clf_cbf), ``obstacles`` (the moving
+obstacles' cells after the move, a tuple of (col, row)).
+
+With ``keep_trajectory`` the episode's poses are kept in ``env.trajectory``, rows of (time_s,
+x_m, y_m, theta_rad): one per 100 Hz tick with the CLF-CBF low level (the path it really drove,
+fig. 4.13), one per move with exact moves.
 """
 from __future__ import annotations
 
@@ -75,6 +100,16 @@ DEFAULT_LAYOUT: tuple[str, ...] = (
     ".##.....",
 )
 
+# The report's grid (figs. 4.3, 4.12): open, start on the left edge, goal on the right
+REPORT_LAYOUT: tuple[str, ...] = (
+    "..........",
+    "..........",
+    ".........G",
+    "..........",
+    "..........",
+)
+OBSERVATIONS = ("map", "distances")
+
 
 @dataclass(frozen=True)
 class UnicycleGridConfig:
@@ -98,11 +133,19 @@ class UnicycleGridConfig:
     margin_m: float = 0.3
     cbf_rate_1ps: float = 3.0
     dt_s: float = 0.01
+    moving_obstacles: int = 0
+    observation: str = "map"
+    start_column: int | None = None
+    keep_trajectory: bool = False
 
     def __post_init__(self) -> None:
         check_finite_fields(self, positive=("random_size", "cell_size_m", "max_moves", "speed_mps", "cbf_rate_1ps",
                                             "ego_semi_major_m", "ego_semi_minor_m", "dt_s"),
-                            non_negative=("random_obstacles", "margin_m"))
+                            non_negative=("random_obstacles", "margin_m", "moving_obstacles"))
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"UnicycleGridConfig.observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if self.start is not None and self.start_column is not None:
+            raise ValueError("UnicycleGridConfig: give start or start_column, not both")
         if self.low_level not in ("exact", "clf_cbf"):
             raise ValueError(f"UnicycleGridConfig.low_level must be 'exact' or 'clf_cbf', got {self.low_level!r}")
         object.__setattr__(self, "layout", tuple(self.layout))
@@ -142,6 +185,10 @@ def _reachable(grid: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     return seen
 
 
+def _moves_apart(a: tuple[int, int], b: tuple[int, int]) -> int:
+    return abs(a[0] - b[0]) + abs(a[1] - b[1])
+
+
 class UnicycleGridEnv(gym.Env):
     """The unicycle grid task (module docstring)."""
 
@@ -161,9 +208,16 @@ class UnicycleGridEnv(gym.Env):
             if c.start is not None:
                 self._check_start(tuple(c.start))
         self.h, self.w = h, w
+        if c.start_column is not None and not 0 <= c.start_column < w:
+            raise ValueError(f"UnicycleGridConfig.start_column {c.start_column} is outside the grid's {w} columns")
         self.action_space = spaces.Discrete(4)
-        self.observation_space = spaces.Box(0.0, 1.0, (8 + h * w,), np.float32)
+        if c.observation == "map":
+            self.observation_space = spaces.Box(0.0, 1.0, (8 + h * w,), np.float32)
+        else:
+            self.observation_space = spaces.Box(-1.0, 1.0, (10,), np.float32)
         self.cell = (0, 0)
+        self.obstacles: list[tuple[int, int]] = []   # the moving obstacles' cells
+        self.trajectory: list[tuple[float, float, float, float]] = []
         self.pose = np.zeros(3)
         self.moves = 0
         self.time_s = 0.0
@@ -189,7 +243,11 @@ class UnicycleGridEnv(gym.Env):
         return np.array([(cell[0] + 0.5) * s, (cell[1] + 0.5) * s])
 
     def blocked(self, cell: tuple[int, int]) -> bool:
-        """An obstacle or outside the grid (the wall)."""
+        """A static obstacle, a moving one or outside the grid (the wall)."""
+        return self.walled(cell) or tuple(cell) in self.obstacles
+
+    def walled(self, cell: tuple[int, int]) -> bool:
+        """A static obstacle or outside the grid (the wall)."""
         c, r = cell
         return not (0 <= c < self.w and 0 <= r < self.h) or bool(self.grid[r, c])
 
@@ -218,25 +276,72 @@ class UnicycleGridEnv(gym.Env):
         else:
             reach = _reachable(self.grid, self.goal)
             free = [(col, row) for row in range(self.h) for col in range(self.w)
-                    if reach[row, col] and (col, row) != self.goal]
+                    if reach[row, col] and (col, row) != self.goal
+                    and (c.start_column is None or col == c.start_column)]
+            if not free:
+                raise ValueError(f"UnicycleGridConfig.start_column {c.start_column} has no free cell "
+                                 "from which the goal can be reached")
             start = free[int(rng.integers(len(free)))]
+        self.obstacles = []
+        for _ in range(c.moving_obstacles):
+            room = [(col, row) for row in range(self.h) for col in range(self.w)
+                    if not self.blocked((col, row)) and _moves_apart((col, row), start) >= 3
+                    and _moves_apart((col, row), self.goal) >= 2]
+            if not room:
+                raise ValueError(f"UnicycleGridConfig.moving_obstacles = {c.moving_obstacles}: no free cell is left "
+                                 "3 moves from the start and 2 from the goal for one of them")
+            self.obstacles.append(room[int(rng.integers(len(room)))])
         self.cell = start
         self.pose = np.array([*self.centre(start), 0.0])
         self.moves = 0
         self.time_s = 0.0
+        self.trajectory = []
+        self._keep_pose()
         return self._observation(), self._info(False, False, False, math.inf)
 
     def _observation(self) -> np.ndarray:
         c, r = self.cell
         gc, gr = self.goal
+        if self.config.observation == "distances":
+            return self._distances()
         head = [c / (self.w - 1), r / (self.h - 1), gc / (self.w - 1), gr / (self.h - 1)]
         head += [float(self.blocked((c + dc, r + dr))) for dc, dr in MOVES]
         obs = np.concatenate((np.array(head, dtype=np.float32), self.grid[::-1].astype(np.float32).ravel()))
         return np.clip(obs, 0.0, 1.0)
 
+    def _distances(self) -> np.ndarray:
+        """The report's distance state (module docstring)."""
+        c, r = self.cell
+        sx, sy, sm = 1.0 / (self.w - 1), 1.0 / (self.h - 1), 1.0 / (self.w + self.h - 2)
+        goal = (self.goal[0] - c, self.goal[1] - r)
+        if self.obstacles:
+            near = min(self.obstacles, key=lambda o: (_moves_apart(o, self.cell), o))
+            obst = (near[0] - c, near[1] - r)
+            far = _moves_apart(near, self.cell) * sm
+        else:
+            obst, far = (0, 0), 1.0   # none: as far as the grid allows, at no offset
+        obs = [goal[0] * sx, goal[1] * sy, obst[0] * sx, obst[1] * sy, _moves_apart(self.goal, self.cell) * sm, far]
+        obs += [float(self.walled((c + dc, r + dr))) for dc, dr in MOVES]
+        return np.clip(np.array(obs, dtype=np.float32), -1.0, 1.0)
+
+    def _keep_pose(self) -> None:
+        if self.config.keep_trajectory:
+            self.trajectory.append((self.time_s, float(self.pose[0]), float(self.pose[1]), float(self.pose[2])))
+
+    def _step_obstacles(self) -> None:
+        """Each moving obstacle's random-walk step (module docstring), in order."""
+        for i, (oc, orow) in enumerate(self.obstacles):
+            options = [(oc, orow)]
+            for dc, dr in MOVES:
+                cell = (oc + dc, orow + dr)
+                if not self.walled(cell) and cell != self.goal and cell != self.cell and cell not in self.obstacles:
+                    options.append(cell)
+            self.obstacles[i] = options[int(self.np_random.integers(len(options)))]
+
     def _info(self, success: bool, collision: bool, blocked: bool, min_h: float) -> dict[str, Any]:
         return {"success": bool(success), "collision": bool(collision), "blocked": bool(blocked),
-                "moves": self.moves, "cell": tuple(self.cell), "time_s": float(self.time_s), "min_h": float(min_h)}
+                "moves": self.moves, "cell": tuple(self.cell), "time_s": float(self.time_s), "min_h": float(min_h),
+                "obstacles": tuple(self.obstacles)}
 
     def step(self, action):
         if not self.action_space.contains(action):
@@ -250,10 +355,13 @@ class UnicycleGridEnv(gym.Env):
             if not collision:
                 self.cell = target
                 self.pose = np.array([*self.centre(target), math.atan2(dr, dc)])
+                self._keep_pose()
         else:
             collision, blocked_move, min_h = self._drive(target, (dc, dr))
         self.moves += 1
         success = not collision and self.cell == self.goal
+        if not collision and not success:
+            self._step_obstacles()
         reward = c.collision_reward if collision else c.goal_reward if success else c.move_reward
         terminated = collision or success
         truncated = not terminated and self.moves >= c.max_moves
@@ -288,6 +396,7 @@ class UnicycleGridEnv(gym.Env):
             dt = min(c.dt_s, abs(err) / w_max)
             self.pose = unicycle_step(self.pose, UnicycleCommand(0.0, math.copysign(w_max, err)), dt)
             self.time_s += dt
+            self._keep_pose()
         self.pose[2] = heading
 
     def _follow(self, start_xy: np.ndarray, direction: np.ndarray, obstacles: list) -> tuple[str, float]:
@@ -307,6 +416,7 @@ class UnicycleGridEnv(gym.Env):
             min_h = min(min_h, dbg["min_h"])
             self.pose = unicycle_step(self.pose, cmd, c.dt_s)
             self.time_s += c.dt_s
+            self._keep_pose()
             if self.blocked(self.cell_of(self.pose[:2])):
                 return "collision", min_h
             if (self.pose[:2] - start_xy) @ direction >= c.cell_size_m:
@@ -340,5 +450,6 @@ class UnicycleGridEnv(gym.Env):
         rows = []
         for r in reversed(range(self.h)):
             rows.append("".join("A" if (c, r) == self.cell else "G" if (c, r) == self.goal
+                                else "O" if (c, r) in self.obstacles
                                 else "#" if self.grid[r, c] else "." for c in range(self.w)))
         return "\n".join(rows) + "\n"

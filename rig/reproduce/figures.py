@@ -12,6 +12,7 @@ none (see ``docs/report_fidelity.md``); the criteria say what is checked, not mo
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,13 +25,15 @@ from .criteria import (Check, all_of, deviates_and_returns, heading_change_in_wi
                        one_closest_approach, out_and_back, pid_fails_early, speed_profile, time_in_window,
                        ttz_gap_mostly_above, ttz_stays_above, wrap_angle)
 from .sources import (RIG_HOCLF_SAFETY, REPORT_SAFETY, Artefact, InProcess, Source, SweepRun, Training, UpRun,
-                      fars230_merge_missing, policy_timing, report_unicycle_fig_4_9, unicycle_fig_4_9)
+                      fars230_merge_missing, grid_report_agent, policy_timing, report_unicycle_fig_4_9,
+                      unicycle_fig_4_9)
 
 # ---------------------------------------------------------------------------------------- sources
 
 NEAR_OBSTACLE_M = 10.0   # fig. 4.10: "while avoiding the obstacle": its centre this close
 DEVIATION_NEAR_M = 20.0  # fig. 4.9 (report variant): off the path only with the obstacle's centre this close (its
                          # barrier starts acting about 20 m out, ecu/controllers/report_clf_cbf_unicycle.py)
+GRID_TRACK_LIMIT_CELLS = 0.25   # fig. 4.13: the driven path within a quarter cell of the cell-to-cell segments
 LANE_LIMIT_M = 0.8   # lane_change.toml: out of its lane beyond 1.75 m - half the ego's width
 REPORT_TYRES = "report"   # the report's Modified Dugoff tyre and Delta-omega wheel (eqs. 5.4-5.6)
 
@@ -53,9 +56,15 @@ SOURCE_LIST: list[Source] = [
               "fig_4_9_scenario), in process"),
     UpRun("fig4_9", "fig4_9_circling_obstacle"),
     Artefact("card_grid", "grid"),
+    Artefact("card_grid_report", "grid_report"),
+    InProcess("grid_report_agent", grid_report_agent,
+              "the shipped grid_report agent with the rig's unicycle CLF-CBF-QP as its low level, 20 held-out "
+              "episodes of the report's grid (vve-rig/UnicycleGridReport-v0, low_level=clf_cbf), in process"),
     Artefact("card_lane3", "lane3"),
     Training("train_grid", "grid", ("--seed", "1", "--preset", "dqn", "--steps", "300000",
                                     "--set", "eps_decay_steps=100000")),
+    Training("train_grid_report", "grid_report", ("--seed", "1", "--preset", "dqn", "--steps", "300000",
+                                                  "--set", "eps_decay_steps=100000")),
     Training("train_lane3", "lane3", ("--seed", "1", "--preset", "ddqn", "--steps", "600000",
                                       "--set", "eps_decay_steps=200000", "--env", "time_limit_s=40")),
     *_report_and_own("lane_change", "lane_change"),
@@ -296,22 +305,53 @@ def _last_episodes(ctx: Context, train_key: str, card_key: str) -> tuple[dict, s
                    f"(`{card.get('command', '')}`)"), None
 
 
-def check_4_11_reward(ctx: Context) -> Outcome:
-    st, source, _ = _last_episodes(ctx, "train_grid", "card_grid")
+def check_4_11_reward(train_key: str, card_key: str):
+    return lambda ctx: _reward_at_end(ctx, train_key, card_key)
+
+
+def _reward_at_end(ctx: Context, train_key: str, card_key: str) -> Outcome:
+    st, source, _ = _last_episodes(ctx, train_key, card_key)
     per_step = st["mean_reward"] / max(st["mean_steps"], 1e-9)
     ok = st["mean_reward"] >= 0.0 and per_step >= 0.0
+    greedy = _greedy_eval(ctx, train_key, card_key)
     chk = Check(ok, f"{st['steps']} steps, {st['episodes']} episodes; last 100 episodes: mean reward "
                     f"{st['mean_reward']:.2f} over {st['mean_steps']:.1f} steps ({per_step:.2f} per step), success "
-                    f"{100 * st['success_rate']:.0f} %, collisions {100 * st['collision_rate']:.0f} %",
+                    f"{100 * st['success_rate']:.0f} %, collisions {100 * st['collision_rate']:.0f} %" + greedy,
                 "" if ok else f"the reward at the end of training is {st['mean_reward']:.2f} per episode "
                               f"({per_step:.2f} per step), not near +0.5", st)
     return Outcome(chk.value, source, chk)
 
 
-def check_4_11_loss_q(ctx: Context) -> Outcome:
+def _greedy_eval(ctx: Context, train_key: str, card_key: str) -> str:
+    """The greedy policy's evaluation beside the training curve (training episodes explore at epsilon
+    0.05 to the end, and each exploring move into a wall or the obstacle costs -300)."""
+    from .sources import POLICIES
+    folder = ctx.result(train_key).out if ctx.retrain and ctx.has(train_key) else POLICIES / ctx.data(card_key)["task"]
+    try:
+        ev = json.loads((folder / "eval_cbf.json").read_text())["summary"]
+    except (OSError, ValueError, KeyError):
+        return ""
+    return (f"; the greedy policy on {ev['episodes']} held-out seeds: success {100 * ev['success_rate']:.0f} %, "
+            f"{ev['collisions']} collisions, mean reward {ev['mean_reward']:.2f} over {ev['mean_steps']:.1f} moves "
+            f"({ev['mean_reward'] / max(ev['mean_steps'], 1e-9):.2f} per move; {folder.name}/eval_cbf.json)")
+
+
+def check_4_11_loss_q(train_key: str, card_key: str):
+    def check(ctx: Context) -> Outcome:
+        return _loss_q(ctx, train_key, card_key)
+    return check
+
+
+def _loss_q(ctx: Context, train_key: str, card_key: str) -> Outcome:
     import csv
-    res = ctx.result("train_grid")
-    with open(res.out / "learning.csv", newline="") as f:
+    from .sources import POLICIES
+    if ctx.retrain and ctx.has(train_key):
+        path, source = ctx.result(train_key).out / "learning.csv", _measured(ctx, train_key)
+    else:
+        card = ctx.data(card_key)
+        path = POLICIES / card["task"] / "learning.csv"
+        source = f"read from the shipped artefact ecu/policies/{card['task']}/learning.csv (`{card.get('command', '')}`)"
+    with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     step = np.array([float(r["env_step"]) for r in rows])
     loss = np.array([float(r["loss_mean"]) for r in rows])
@@ -327,7 +367,66 @@ def check_4_11_loss_q(ctx: Context) -> Outcome:
     chk = Check(not why, f"loss: first 10k steps {first:.2f}, after 100k {loss_late:.2f}; "
                          f"mean Q after 100k {q_late:.2f}",
                 "; ".join(why), {"loss_first": first, "loss_after_100k": loss_late, "mean_q_after_100k": q_late})
-    return Outcome(chk.value, _measured(ctx, "train_grid"), chk)
+    return Outcome(chk.value, source, chk)
+
+
+# ---- figs. 4.12-4.13: the report's grid agent over the CLF-CBF-QP
+
+def _grid_demo(d: dict) -> dict:
+    """The episode the figures show: of the successful ones, the one whose obstacle came closest."""
+    ok = [e for e in d["episodes"] if e["success"]] or d["episodes"]
+    return min(ok, key=lambda e: min(abs(a[0] - b[0]) + abs(a[1] - b[1])
+                                     for a, b in zip(e["cells"], e["obstacle_cells"])))
+
+
+def check_4_12(ctx: Context) -> Outcome:
+    d = ctx.data("grid_report_agent")
+    eps = d["episodes"]
+    n, succ = len(eps), sum(e["success"] for e in eps)
+    coll = sum(e["collision"] for e in eps)
+    left = all(e["cells"][0][0] == 0 for e in eps)
+    demo = _grid_demo(d)
+    gap = min(abs(a[0] - b[0]) + abs(a[1] - b[1]) for a, b in zip(demo["cells"], demo["obstacle_cells"]))
+    ok = succ >= 0.9 * n and coll == 0 and left
+    value = (f"{succ}/{n} held-out episodes reach the goal on the right from the left edge, {coll} collisions, "
+             f"{sum(e['blocked_moves'] for e in eps)} moves stopped by the barriers; mean "
+             f"{np.mean([e['moves'] for e in eps]):.1f} moves; shown: seed {demo['seed']}, {demo['moves']} moves, "
+             f"the obstacle {gap} cell(s) away at the closest")
+    why = [] if ok else [f"{succ}/{n} reach the goal (criterion >= 90 %)" if succ < 0.9 * n else "",
+                         f"{coll} collisions" if coll else "", "" if left else "not every start is on the left edge"]
+    return Outcome(value, _measured(ctx, "grid_report_agent"),
+                   Check(ok, value, "; ".join(w for w in why if w),
+                         {"episodes": n, "successes": succ, "collisions": coll}))
+
+
+def _cross_track_m(xy: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Each point's distance to the polyline through ``centres``."""
+    if len(centres) < 2:
+        return np.linalg.norm(xy - centres[0], axis=1)
+    a, b = centres[:-1], centres[1:]
+    ab = b - a
+    L2 = np.maximum((ab ** 2).sum(axis=1), 1e-12)
+    t = np.clip(((xy[:, None, :] - a[None]) * ab[None]).sum(axis=2) / L2[None], 0.0, 1.0)
+    near = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(xy[:, None, :] - near, axis=2).min(axis=1)
+
+
+def check_4_13(ctx: Context) -> Outcome:
+    d = ctx.data("grid_report_agent")
+    eps = d["episodes"]
+    limit = GRID_TRACK_LIMIT_CELLS * d["cell_size_m"]
+    worst = max(float(_cross_track_m(e["trajectory"][:, 1:3], e["centres"]).max()) for e in eps)
+    min_h = min(e["min_h"] for e in eps)
+    coll = sum(e["collision"] for e in eps)
+    ends = sum(e["success"] for e in eps)
+    ok = worst <= limit and min_h >= -1e-3 and coll == 0
+    value = (f"over {len(eps)} episodes the driven path stays within {worst:.2f} m of the cell-to-cell segments "
+             f"(limit {limit:g} m), least barrier value {min_h:.3f}, {coll} collisions, {ends} reach the goal")
+    why = "; ".join(w for w in (f"{worst:.2f} m off the segments (> {limit:g} m)" if worst > limit else "",
+                                f"least barrier value {min_h:.3f} < 0" if min_h < -1e-3 else "",
+                                f"{coll} collisions" if coll else "") if w)
+    return Outcome(value, _measured(ctx, "grid_report_agent"),
+                   Check(ok, value, why, {"max_cross_track_m": worst, "min_h": min_h, "collisions": coll}))
 
 
 def check_4_22_level(ctx: Context) -> Outcome:
@@ -779,6 +878,51 @@ def draw_unicycle(which: str, key: str = "unicycle_fig4_9"):
     return draw
 
 
+def draw_grid_report(which: str):
+    """Fig. 4.12 (``which`` = "cells": the agent's cell-to-cell moves in blue, the obstacle's in red)
+    or 4.13 ("path": the path the CLF-CBF-QP drove over those moves) of the shown episode."""
+    def draw(ctx: Context, row: Row):
+        from matplotlib.patches import Rectangle
+        from rig.report.plotting import new_figure
+        d = ctx.data("grid_report_agent")
+        e, s = _grid_demo(d), d["cell_size_m"]
+        fig = new_figure(10.5, 4.6)
+        ax = fig.subplots()
+        for c in range(d["grid_w"] + 1):
+            ax.axvline(c * s, color="0.85", lw=0.7)
+        for r in range(d["grid_h"] + 1):
+            ax.axhline(r * s, color="0.85", lw=0.7)
+        gx, gy = d["goal"]
+        ax.add_patch(Rectangle((gx * s, gy * s), s, s, color="#8fd18f", alpha=0.7, label="goal"))
+        sx, sy = e["cells"][0]
+        ax.add_patch(Rectangle((sx * s, sy * s), s, s, color="#ffe066", alpha=0.7, label="start"))
+        ob = np.array([((c + 0.5) * s, (r + 0.5) * s) for c, r in e["obstacle_cells"]])
+        ax.plot(ob[:, 0], ob[:, 1], color="#d62828", lw=1.6, marker="s", ms=4, label="moving obstacle (cells)")
+        if which == "cells":
+            ax.plot(e["centres"][:, 0], e["centres"][:, 1], color="#1f5fbf", lw=1.8, marker="o", ms=4,
+                    label="agent's moves (cell centres)")
+            title = "fig. 4.12 (rig): the grid_report DQN agent and a moving obstacle"
+        else:
+            ax.plot(e["centres"][:, 0], e["centres"][:, 1], "k--", lw=0.9, label="agent's moves (cell centres)")
+            ax.plot(e["trajectory"][:, 1], e["trajectory"][:, 2], color="#1f5fbf", lw=1.8,
+                    label="path driven by the CLF-CBF-QP (100 Hz)")
+            title = "fig. 4.13 (rig): the path the CLF-CBF-QP drove for the agent's moves"
+        for k in range(0, len(e["cells"]), 4):   # move numbers: where each was at the same move
+            for xy, color in ((e["centres"][k], "#1f5fbf"), (ob[k], "#d62828")):
+                ax.annotate(str(k), xy, xytext=(3, 3), textcoords="offset points", fontsize=7, color=color)
+        ax.set_xlim(0, d["grid_w"] * s)
+        ax.set_ylim(0, d["grid_h"] * s)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{title} (seed {e['seed']}; numbers: move)", fontsize=10)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        out = ctx.out / "figures" / row.picture_name
+        fig.savefig(out)
+        return out
+    return draw
+
+
 def _sweep_png(name: str):
     return lambda ctx, row: ctx.result("latency_sweep").out / name
 
@@ -848,21 +992,41 @@ ROWS: list[Row] = [
         "theta within 30 deg of the path's direction throughout; its largest deviation while the obstacle's centre is "
         "within 10 m (avoiding it); within 2 deg over the last 2 s",
         ("unicycle_fig4_9",), check_4_10, draw_unicycle("theta"), tag="rig-unicycle", fast=True),
-    Row("4.11", "DQN grid agent (the unicycle grid task): reward at the end of training",
+    Row("4.11", "DQN agent on the report's grid (grid_report: a moving obstacle, the distance state): reward at the "
+                "end of training",
         "reward \"starting from a highly negative value -6.2 and stabilizing near 0.5 after 300,000 steps\" "
         "(sec. 4.3.1)",
         "the reward has risen to a positive level by the end (last 100 training episodes: >= 0 per episode and per "
         "step)",
-        ("card_grid",), check_4_11_reward, _curves_picture("train_grid", "card_grid", ("reward", "loss", "mean_q"),
-                                                           "fig. 4.11 (rig): DQN training"),
-        fast=True, retrain_needs=("train_grid",)),
-    Row("4.11", "DQN grid agent: loss and mean Q during training",
+        ("card_grid_report",), check_4_11_reward("train_grid_report", "card_grid_report"),
+        _curves_picture("train_grid_report", "card_grid_report", ("reward", "loss", "mean_q"),
+                        "fig. 4.11 (rig): DQN training on the report's grid"),
+        fast=True, retrain_needs=("train_grid_report",)),
+    Row("4.11", "the same agent: loss and mean Q during training",
         "loss \"decreases rapidly from an initial high value 106 to a more stable range after 100,000 steps\"; mean Q "
         "\"stable value range around 20 after 100,000 steps\" (sec. 4.3.1)",
         "after 100k steps the loss is below half its first-10k mean, and the mean Q is within 10-30",
-        (), check_4_11_loss_q, tag="loss-q", retrain_needs=("train_grid",),
-        not_run="the shipped artefact (ecu/policies/grid) has the loss and mean-Q curves only as PNGs, not their "
-                "values; rig reproduce 4.11 --retrain trains with the report's 300,000 steps and checks learning.csv"),
+        ("card_grid_report",), check_4_11_loss_q("train_grid_report", "card_grid_report"), tag="loss-q", fast=True,
+        retrain_needs=("train_grid_report",)),
+    Row("4.11", "DQN agent on the rig's own grid task (a static maze, the map state): reward at the end of training",
+        "as above (sec. 4.3.1)",
+        "as above",
+        ("card_grid",), check_4_11_reward("train_grid", "card_grid"),
+        _curves_picture("train_grid", "card_grid", ("reward", "loss", "mean_q"), "fig. 4.11 (rig): DQN training"),
+        tag="rig-grid", fast=True, retrain_needs=("train_grid",)),
+    Row("4.12", "the grid_report agent deciding each move, the rig's unicycle CLF-CBF-QP driving it, on 20 held-out "
+                "episodes",
+        "\"the agent can navigate through the grid while avoiding obstacles ... begins from the starting position on "
+        "the left and successfully reaches the goal area on the right\" (sec. 4.3.1)",
+        ">= 90 % of the episodes reach the goal from the left edge, none collides (the figure shows the successful "
+        "episode whose obstacle came closest)",
+        ("grid_report_agent",), check_4_12, draw_grid_report("cells"), fast=True),
+    Row("4.13", "the path the CLF-CBF-QP drove for those moves",
+        "\"the rough sketch generated by the DRL high-level agent is successfully converted into a control feasible "
+        "path that can be tracked by the vehicle ... without colliding with obstacles\" (sec. 4.3.1)",
+        f"the driven path within a quarter cell ({GRID_TRACK_LIMIT_CELLS:g} x 5 m) of the segments between the cells "
+        "it moved through, least barrier value >= 0, no collision, in every episode",
+        ("grid_report_agent",), check_4_13, draw_grid_report("path"), fast=True),
     *_report_ctrl_rows(
         "4.15", "lane_change", "single lane change at 15 m/s (lane_change), no obstacle",
         "HOCLF-QP: \"the tracking performance is highly accurate throughout the entire path ... minimal lateral "

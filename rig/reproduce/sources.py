@@ -17,6 +17,7 @@ the table quotes as the rig value's origin.
 from __future__ import annotations
 
 import json
+import math
 import re
 import subprocess
 import time
@@ -382,3 +383,32 @@ def policy_timing(_out: Path, task: str = "lane3", decisions: int = 3000) -> dic
     us = np.asarray(ns, float) / 1e3
     return {"task": task, "decisions": decisions, "mean_us": float(us.mean()), "median_us": float(np.median(us)),
             "p99_us": float(np.percentile(us, 99)), "load_average": os.getloadavg()}
+
+
+def grid_report_agent(_out: Path, episodes: int = 20, first_seed: int = 20_000) -> dict:
+    """The shipped ``grid_report`` agent (the report's grid: a moving obstacle, the distance state)
+    deciding every move and the rig's unicycle CLF-CBF-QP driving it (``low_level`` clf_cbf, barriers
+    on) on ``episodes`` seeds it was not trained on (training draws from ``rig train --seed``'s
+    stream): per episode its outcome, the cells it and the obstacle went through and the path it drove."""
+    import gymnasium as gym
+    import ecu.learning  # noqa: F401  (registers the ids)
+    from ecu.policy import NumpyPolicy
+    policy = NumpyPolicy.load(POLICIES / "grid_report" / "policy.npz")
+    env = gym.make("vve-rig/UnicycleGridReport-v0", low_level="clf_cbf", keep_trajectory=True).unwrapped
+    runs = []
+    for seed in range(first_seed, first_seed + episodes):
+        obs, info = env.reset(seed=seed)
+        cells, obstacles, min_h, blocked = [info["cell"]], [info["obstacles"][0]], math.inf, 0
+        while True:
+            obs, _, term, trunc, info = env.step(policy.greedy_action(obs))
+            cells.append(info["cell"])
+            obstacles.append(info["obstacles"][0])
+            min_h, blocked = min(min_h, info["min_h"]), blocked + int(info["blocked"])
+            if term or trunc:
+                break
+        runs.append({"seed": seed, "success": info["success"], "collision": info["collision"], "moves": info["moves"],
+                     "blocked_moves": blocked, "min_h": min_h, "time_s": info["time_s"], "cells": cells,
+                     "obstacle_cells": obstacles, "trajectory": np.array(env.trajectory),
+                     "centres": np.array([env.centre(c) for c in cells])})
+    return {"episodes": runs, "goal": env.goal, "cell_size_m": env.config.cell_size_m, "grid_w": env.w,
+            "grid_h": env.h}

@@ -113,7 +113,7 @@ def test_speed_profile_numbers():
 # ------------------------------------------------------------------------------- the registry
 
 def test_every_figure_of_the_brief_has_a_row_and_fast_rows_exist():
-    want = ["3.10", "3.11", "4.9", "4.10", "4.11", "4.15", "4.16", "4.17", "4.18", "4.19", "4.20", "4.21", "4.22",
+    want = ["3.10", "3.11", "4.9", "4.10", "4.11", "4.12", "4.13", "4.15", "4.16", "4.17", "4.18", "4.19", "4.20", "4.21", "4.22",
             "4.23", "4.24", "4.3.2", "5.12", "5.13", "5.14", "5.15", "5.16", "5.17"]
     assert FIGURE_IDS == want
     assert len({r.label for r in ROWS}) == len(ROWS)     # each row named once
@@ -179,7 +179,10 @@ def test_fast_reproduce_writes_one_table_with_a_row_per_figure(tmp_path, rig):
                 assert (out / r["picture"]).stat().st_size > 10_000
     # the artefact rows read the shipped cards; an in-process run and a lockstep run were made
     by_row = {r["row"]: r for r in rows}
-    assert by_row["4.11"]["source"].startswith("read from the shipped artefact ecu/policies/grid/model_card.json")
+    assert by_row["4.11"]["source"].startswith("read from the shipped artefact ecu/policies/grid_report/model_card.json")
+    assert by_row["4.11 (loss-q)"]["source"].startswith("read from the shipped artefact ecu/policies/grid_report/learning.csv")
+    assert by_row["4.11 (rig-grid)"]["source"].startswith("read from the shipped artefact ecu/policies/grid/model_card.json")
+    assert by_row["4.12"]["agrees"] in ("yes", "no") and (out / "figures" / "4.13.png").exists()
     assert by_row["4.10"]["agrees"] in ("yes", "no") and (out / "figures" / "4.10.png").exists()
     lockstep = [r for r in ran if "`rig up" in r["source"]]
     from ecu.controllers import known_controllers

@@ -15,6 +15,8 @@ VARIANTS = [
     ("vve-rig/UnicycleGrid-v0", {}),
     ("vve-rig/UnicycleGrid-v0", {"random_layout": True}),
     ("vve-rig/UnicycleGrid-v0", {"low_level": "clf_cbf"}),
+    ("vve-rig/UnicycleGridReport-v0", {}),
+    ("vve-rig/UnicycleGridReport-v0", {"low_level": "clf_cbf"}),
     ("vve-rig/LaneChange2-v0", {}),
     ("vve-rig/LaneChange3-v0", {}),
     ("vve-rig/LaneChange3-v0", {"safety": False}),
@@ -24,7 +26,7 @@ VARIANTS = [
 
 
 def test_ids_are_registered_on_import():
-    assert set(ENV_IDS) == {"vve-rig/UnicycleGrid-v0", "vve-rig/LaneChange2-v0", "vve-rig/LaneChange3-v0",
+    assert set(ENV_IDS) == {"vve-rig/UnicycleGrid-v0", "vve-rig/UnicycleGridReport-v0", "vve-rig/LaneChange2-v0", "vve-rig/LaneChange3-v0",
                             "vve-rig/CrosswalkBrake-v0"}
     for env_id in ENV_IDS:
         assert env_id in gym.registry
@@ -68,6 +70,7 @@ def _same(a, b) -> None:
 @pytest.mark.parametrize("env_id,kwargs,n_steps", [
     ("vve-rig/UnicycleGrid-v0", {}, 300),
     ("vve-rig/UnicycleGrid-v0", {"random_layout": True}, 300),
+    ("vve-rig/UnicycleGridReport-v0", {}, 300),
     ("vve-rig/LaneChange2-v0", {}, 40),
     ("vve-rig/LaneChange3-v0", {}, 40),
     ("vve-rig/CrosswalkBrake-v0", {}, 60),
@@ -77,7 +80,7 @@ def test_deterministic_for_a_seed(env_id, kwargs, n_steps):
 
 
 @pytest.mark.parametrize("env_id", ["vve-rig/LaneChange3-v0", "vve-rig/CrosswalkBrake-v0",
-                                    "vve-rig/UnicycleGrid-v0"])
+                                    "vve-rig/UnicycleGrid-v0", "vve-rig/UnicycleGridReport-v0"])
 def test_seeds_draw_different_episodes(env_id):
     env = gym.make(env_id, **({"random_layout": True} if "Grid" in env_id else {}))
     starts = {env.reset(seed=s)[0].tobytes() for s in range(8)}
@@ -102,13 +105,13 @@ def test_rig_eval_switches_each_tasks_own_layer():
     is the CLF-CBF-QP's ``barriers``, and its default exact moves have none). Each task is made here
     with its layer on and off, as ``rig eval`` makes it."""
     from ecu.learning.tasks import layer_kwargs, make_env
-    for task in ("grid", "lane2", "lane3", "crosswalk"):
+    for task in ("grid", "grid_report", "lane2", "lane3", "crosswalk"):
         for on in (True, False):
             env = make_env(task, **layer_kwargs(task, on))
             try:
                 env.reset(seed=0)
                 cfg = env.unwrapped.config
-                if task == "grid":
+                if task.startswith("grid"):
                     assert (cfg.low_level, cfg.barriers) == ("clf_cbf", on)
                 else:
                     assert cfg.safety is on
