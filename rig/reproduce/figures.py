@@ -76,6 +76,7 @@ SOURCE_LIST: list[Source] = [
           precondition=fars230_merge_missing),
     UpRun("highway2", "highway2"),
     UpRun("highway3", "highway3"),
+    UpRun("highway3_report", "highway3_report"),
     InProcess("policy_timing", policy_timing,
               "3000 greedy decisions of ecu/policies/lane3 in the ECU's numpy policy, in process"),
     UpRun("crosswalk_agent", "crosswalk_agent"),
@@ -1097,11 +1098,17 @@ ROWS: list[Row] = [
         "collision-free to the destination (sec. 4.3.2)",
         "no collision, route finished; one lane change out of its start lane and one back",
         ("highway2",), check_highway("highway2", 1), _report_png("highway2", "trajectories.png")),
-    Row("4.24", "three-lane highway with the shipped lane3 DDQN agent (highway3); lockstep",
+    Row("4.24", "the report's three-lane test case (highway3_report: from the upper lane, one group of slower cars "
+                "fills the upper two lanes, the next the lower two) with the shipped lane3 DDQN agent; lockstep",
         "\"two consecutive lane-change maneuvers to transition smoothly into the lower lane ... then another two "
         "consecutive lane-change maneuvers and returns to the upper lane\", collision-free (sec. 4.3.2)",
         "no collision, route finished; two consecutive lane changes one way, then two back",
-        ("highway3",), check_highway("highway3", 2), _report_png("highway3", "trajectories.png"),
+        ("highway3_report",), check_highway("highway3_report", 2), _report_png("highway3_report", "trajectories.png"),
+        context="The report gives no traffic layout; highway3_report's is the rig's (its TOML header)."),
+    Row("4.24", "the rig's own three-lane highway (highway3: the ego starts in the middle lane) with the same agent",
+        "as above (sec. 4.3.2)",
+        "as above",
+        ("highway3",), check_highway("highway3", 2), _report_png("highway3", "trajectories.png"), tag="rig-layout",
         context="The rig's highway3 is its own fixed traffic layout (moving cars), not the report's."),
     Row("4.3.2", "low-level HOCLF-HOCBF-QP time per 10 ms step: the report's controller in the lockstep runs of "
                  "this invocation",

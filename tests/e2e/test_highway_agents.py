@@ -52,3 +52,20 @@ def test_highway_passes_with_the_shipped_agent_in_the_ecu(tmp_path, rig, scenari
           f"{sorted(lanes)}, {s['ecu']['safety_interventions']} filtered frames")
     # the agent decides in the loop (it changes lanes) with the filter under it
     assert len(decided) > 2000 and changes >= 1
+
+
+def test_the_reports_three_lane_case_goes_two_lanes_down_and_two_back_up(tmp_path, rig):
+    """Fig. 4.24's manoeuvre (highway3_report): from the upper lane, two consecutive changes down to
+    the lower lane past one group, then two back up past the next, collision-free to the 600 m."""
+    from rig.reproduce.criteria import lane_sequence, out_and_back
+    run = rig.up(tmp_path / "h3r", "--scenario", "highway3_report")
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
+    s = run.summary
+    assert s["verdict"] == "pass" and not s["collision"] and s["ego_finished"]
+    recs, _ = recover_messages(run.out / "run.mcap")
+    tele = [(t_ns / 1e9, json.loads(d)) for topic, t_ns, d in recs if topic == "/telemetry/ecu"]
+    t = np.array([tt for tt, r in tele if "decision_lane_offset_m" in r])
+    off = np.array([r["decision_lane_offset_m"] for _, r in tele if "decision_lane_offset_m" in r])
+    lanes = [lane for _, lane in lane_sequence(t, off, 4.0)]
+    print(f"\n[ddqn] highway3_report: lanes {lanes}, {s['sim_time_s']:.1f} s")
+    assert lanes[0] == 2 and out_and_back(lanes, 2), lanes
