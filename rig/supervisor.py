@@ -29,7 +29,7 @@ from runtime.lockstep_barrier import RESEND_S, UdpBarrierServer, ZenohBarrierSer
 from runtime.output_dir import check_output_dir, make_output_dir
 from rig.deployment import Deployment, load_deployment
 from rig.process_table import CAN_BUS_MODULE, processes_for
-from rig.summary import build_summary, format_summary
+from rig.summary import build_summary, format_summary, safety_words
 from rig.vve import VveOptions, prepare_vve
 from runtime.control_plane import ControlPlane, key_source, open_session, write_credentials
 from runtime.errors import RigError, RigInitializationError, RigOperationError, RigTimeoutError
@@ -581,7 +581,8 @@ class Supervisor:
             for spec in self.processes:
                 self._spawn(spec.name, spec.module, ["--config", str(self.run_dir / "config.json")])
             self._say(f"{self.scenario.name}: {self.scenario.title}\n"
-                      f"run folder {self.run_dir}; {cfg.time_mode}; safety filter {'on' if cfg.safety else 'OFF'}")
+                      f"run folder {self.run_dir}; {cfg.time_mode}; "
+                      f"{safety_words(cfg.safety, self.scenario.ecu.safety)}")
             self._wait_healthy([p.name for p in self.processes])
             max_frames = int(round(self.scenario.end.duration_s / DT_S))
             if cfg.time_mode == "lockstep":

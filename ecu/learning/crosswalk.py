@@ -30,7 +30,10 @@ margin 1.5 m; "none" with ``safety=False``), with the ECU's crosswalk rule under
 standing obstacle to the filter; ``crosswalk_guard=False`` leaves it out, and so does
 ``safety=False``). Actions ``Discrete(2)``: 0 go, ``Decision(route speed)``; 1 stop,
 ``Decision(route speed, stop=True)``, which the low level carries out as a target speed of 0
-(speed_pi: from 15 m/s to a standstill in about 12 s and 50 m).
+(speed_pi: from 15 m/s to a standstill in about 12 s and 50 m). With ``stop_profile`` =
+"constant_decel" a stop follows the report's desired braking profile instead, exactly as the ECU
+slot's (``ecu.controllers.ddqn_decision``, ``stop_decel_mps2`` 1.5 m/s^2, ``stop_margin_m`` 6 m):
+anchored when the agent switches to stop, dropped by a go.
 
 Observation ``Box(-1, 1, (5, 5), float32)`` (``ecu.observation``): rows ego and the
 nearest 4 road users within ``observation_range_m`` (here: the 2 pedestrians; rows 3-4 zero),
@@ -85,6 +88,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ecu.controllers import check_finite_fields, params_from_dict
+from ecu.braking_profile import STOP_PROFILES, StopProfile
 from ecu.controllers.ddqn_decision import GO, STOP  # the ECU slot's actions
 from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, Route
@@ -123,6 +127,10 @@ class CrosswalkConfig:
     # the safety layer's crosswalk rule (ecu.crosswalk_guard), as the ECU applies it: with safety=True
     crosswalk_guard: bool = True
     vehicle_backend: str = "auto"
+    # how a stop is carried out, as the ECU slot's DdqnCrosswalkParams (module docstring)
+    stop_profile: str = "none"
+    stop_decel_mps2: float = 1.5
+    stop_margin_m: float = 6.0
 
     def __post_init__(self) -> None:
         check_finite_fields(self, positive=("pedestrian_speed_min_mps", "stopped_speed_mps", "time_limit_s",
@@ -131,6 +139,13 @@ class CrosswalkConfig:
                                           "occupied_progress_penalty_per_m"))
         if self.busy_probability > 1.0:
             raise ValueError("CrosswalkConfig.busy_probability must be in [0, 1]")
+        if self.stop_profile not in STOP_PROFILES:
+            raise ValueError(f"CrosswalkConfig.stop_profile must be one of {list(STOP_PROFILES)}, "
+                             f"got {self.stop_profile!r}")
+        if not (math.isfinite(self.stop_decel_mps2) and self.stop_decel_mps2 > 0.0):
+            raise ValueError(f"CrosswalkConfig.stop_decel_mps2 must be > 0, got {self.stop_decel_mps2}")
+        if not (math.isfinite(self.stop_margin_m) and self.stop_margin_m >= 0.0):
+            raise ValueError(f"CrosswalkConfig.stop_margin_m must be >= 0, got {self.stop_margin_m}")
         if self.pedestrian_speed_max_mps < self.pedestrian_speed_min_mps:
             raise ValueError("CrosswalkConfig.pedestrian_speed_max_mps must be >= pedestrian_speed_min_mps")
 
@@ -234,6 +249,8 @@ class CrosswalkBrakeEnv(gym.Env):
         self._walks = [(float(p0[0]), float(p0[1]), float(p1[0] - p0[0]), float(p1[1] - p0[1]),
                         float(math.hypot(p1[0] - p0[0], p1[1] - p0[1])), float(v), float(ph))
                        for p0, p1, v, ph in walks]
+        self._profile: StopProfile | None = None
+        self._last_action = GO
         self._ep = {"busy": busy, "steps": 0, "collision": False, "entered": False,
                     "passed": False, "stopped_before": False, "stop_rewarded": False, "occupied": False,
                     "min_distance_m": math.inf,
@@ -300,7 +317,15 @@ class CrosswalkBrakeEnv(gym.Env):
         if not self._ep:
             raise RuntimeError("step() before reset()")
         c, ep, low, actors = self.config, self._ep, self.low, self.actors
-        decision = Decision(self.route.speed_mps, 0.0, stop=int(action) == STOP)
+        stop = int(action) == STOP
+        if not stop:
+            self._profile = None
+        elif c.stop_profile != "none" and self._last_action != STOP:   # a stop decided now anchors a profile
+            ego = low.ego()
+            self._profile = StopProfile.start(self.origin, self.t[0], self.t[1], self.s_near - c.stop_margin_m,
+                                              0.5 * EGO_LENGTH_M, ego.x_m, ego.y_m, ego.speed_mps, c.stop_decel_mps2)
+        self._last_action = int(action)
+        decision = Decision(self.route.speed_mps, 0.0, stop=stop, stop_profile=self._profile)
         reward = 0.0
         for _ in range(DECISION_TICKS):
             s0 = self._s_front()

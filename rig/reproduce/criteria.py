@@ -34,6 +34,13 @@ def all_of(*checks: Check) -> Check:
                  "; ".join(c.why for c in checks if not c.ok), numbers)
 
 
+def moving_median(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
+    """Each sample's median over the samples within +-window_s / 2 of it (edges: what there is)."""
+    lo = np.searchsorted(t, t - 0.5 * window_s, side="left")
+    hi = np.searchsorted(t, t + 0.5 * window_s, side="right")
+    return np.array([np.median(x[a:b]) for a, b in zip(lo, hi)])
+
+
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Angles into [-pi, pi)."""
     return (np.asarray(a, float) + math.pi) % (2.0 * math.pi) - math.pi
@@ -60,14 +67,18 @@ def change_interval(t: np.ndarray, angle_rad: np.ndarray, threshold_rad: float,
 
 def heading_change_in_window(t: np.ndarray, yaw_rad: np.ndarray, window_s: tuple[float, float],
                              threshold_deg: float = 2.0, max_duration_s: float = 6.0,
-                             settle_s: float = 1.0) -> Check:
+                             settle_s: float = 1.0, median_s: float = 0.0) -> Check:
     """Fig. 5.17's "the heading remains relatively stable, except for a significant change between
     approximately 17 s and 21 s; after the lane change it stabilizes again": the yaw leaves
     ``threshold_deg`` about its start value only inside ``window_s`` (the change starts and ends in
     it), the change lasts at most ``max_duration_s``, and over the last ``settle_s`` of the run the
-    yaw moves by less than ``threshold_deg`` (steady again)."""
+    yaw moves by less than ``threshold_deg`` (steady again). With ``median_s`` > 0 the yaw is first
+    a moving median over that long (a yaw from position fixes carries their noise: at 5 m/s and
+    1.5 cm per fix, 10 Hz, about +-2 deg)."""
     t = np.asarray(t, float)
     yaw = np.unwrap(np.asarray(yaw_rad, float))
+    if median_s > 0.0 and len(t) > 1:
+        yaw = moving_median(t, yaw, median_s)
     thr = math.radians(threshold_deg)
     span = change_interval(t, yaw, thr)
     tail = yaw[t >= t[-1] - settle_s]

@@ -81,7 +81,10 @@ SOURCE_LIST: list[Source] = [
               "3000 greedy decisions of ecu/policies/lane3 in the ECU's numpy policy, in process"),
     UpRun("crosswalk_agent", "crosswalk_agent"),
     UpRun("crosswalk_agent_realtime", "crosswalk_agent", realtime=True),
+    UpRun("crosswalk_agent_profile", "crosswalk_agent_profile"),
+    UpRun("crosswalk_agent_profile_realtime", "crosswalk_agent_profile", realtime=True),
     UpRun("vve_closed_loop_fig4_16", "fig4_16_static_obstacle", ("--vve", "--closed-loop")),
+    UpRun("vve_closed_loop_lane_change", "vve_bicyclist_lane_change", ("--vve", "--closed-loop")),
     UpRun("vve_replay_fars145", "fars145", ("--vve", "--trace", "{car_drive}"), needs_trace=True),
 ]
 SOURCES: dict[str, Source] = {s.key: s for s in SOURCE_LIST}
@@ -783,6 +786,20 @@ def check_5_16_closed_loop(ctx: Context) -> Outcome:
     return Outcome(chk.value, _measured(ctx, "vve_closed_loop_fig4_16"), chk)
 
 
+VVE_YAW_MEDIAN_S = 1.0      # fig. 5.17: the VVE yaw comes from the RTK fixes (about +-2 deg of noise at 5 m/s)
+VVE_TRACKING_LIMIT_M = 0.5   # fig. 5.16 (a): "closely follows the reference path, though small tracking errors"
+
+
+def check_5_16_lane_change(ctx: Context) -> Outcome:
+    run = ctx.run("vve_closed_loop_lane_change")
+    _, e = run.lateral_error()
+    worst = float(np.nanmax(np.abs(e))) if len(e) else math.nan
+    track = Check(worst <= VVE_TRACKING_LIMIT_M, f"pure pursuit within {worst:.3f} m of the planned lane change",
+                  f"{worst:.3f} m off the planned path (> {VVE_TRACKING_LIMIT_M:g} m)", {"max_abs_error_m": worst})
+    chk = all_of(_passes(run), track, _vve_consistency(run))
+    return Outcome(chk.value, _measured(ctx, "vve_closed_loop_lane_change"), chk)
+
+
 def check_5_16_replay(ctx: Context) -> Outcome:
     run = ctx.run("vve_replay_fars145")
     chk = _vve_consistency(run)
@@ -791,13 +808,14 @@ def check_5_16_replay(ctx: Context) -> Outcome:
     return Outcome(chk.value, _measured(ctx, "vve_replay_fars145"), chk)
 
 
-def check_5_17(ctx: Context) -> Outcome:
-    from rig.report import load_vve
-    run = ctx.run("vve_closed_loop_fig4_16")
-    vv = load_vve(run.view)
-    ego = vv.ego
-    chk = heading_change_in_window(ego.t_s, ego.yaw_rad, (15.0, 23.0))
-    return Outcome(chk.value, _measured(ctx, "vve_closed_loop_fig4_16") + " (the virtual ego's yaw, every tick)", chk)
+def check_5_17(key: str):
+    def check(ctx: Context) -> Outcome:
+        from rig.report import load_vve
+        run = ctx.run(key)
+        ego = load_vve(run.view).ego
+        chk = heading_change_in_window(ego.t_s, ego.yaw_rad, (15.0, 23.0), median_s=VVE_YAW_MEDIAN_S)
+        return Outcome(chk.value, _measured(ctx, key) + " (the virtual ego's yaw, every tick)", chk)
+    return check
 
 
 # ---- pictures drawn here
@@ -1126,61 +1144,117 @@ ROWS: list[Row] = [
         "per step\", 0.3 % of the 200 ms cycle; low level 100 Hz, high level 5 Hz (sec. 4.3.2)",
         "mean time per decision <= 0.60 ms (<= 0.3 % of the 200 ms cycle); decisions every 200 ms",
         ("policy_timing",), check_timing_ddqn, tag="ddqn", fast=True),
+    Row("5.12", "crosswalk with the shipped DDQN brake agent and the report's desired braking profile (crosswalk_agent_profile, 15 m/s); lockstep (simulated time: the "
+                "rig's stand-in for MIL)",
+        "MIL: the vehicle \"decelerates to follow the desired braking profile which is decreasing its speed smoothly "
+        "from 15 m/s to 0 m/s\" and stops before the crosswalk (sec. 5.3.1)",
+        "a standstill (<= 0.1 m/s) short of the occupied crosswalk, never on it, and the speed never rising again by "
+        "more than 0.3 m/s on the way down",
+        ("crosswalk_agent_profile",), check_crosswalk_stop("crosswalk_agent_profile"), _report_png("crosswalk_agent_profile", "speed.png")),
     Row("5.12", "crosswalk with the shipped DDQN brake agent (crosswalk_agent, 15 m/s); lockstep (simulated time: the "
                 "rig's stand-in for MIL)",
         "MIL: the vehicle \"decelerates to follow the desired braking profile which is decreasing its speed smoothly "
         "from 15 m/s to 0 m/s\" and stops before the crosswalk (sec. 5.3.1)",
         "a standstill (<= 0.1 m/s) short of the occupied crosswalk, never on it, and the speed never rising again by "
         "more than 0.3 m/s on the way down",
-        ("crosswalk_agent",), check_crosswalk_stop("crosswalk_agent"), _report_png("crosswalk_agent", "speed.png")),
+        ("crosswalk_agent",), check_crosswalk_stop("crosswalk_agent"), _report_png("crosswalk_agent", "speed.png"),
+        tag="step-stop"),
     Row("5.12", "the same run: the speed profile's shape",
         "\"initially, the vehicle maintains the set speed of 15 m/s\"; \"at lower speeds, the vehicle exhibits some "
         "abrupt braking behavior\" (sec. 5.3.1)",
         "15 m/s held (within 0.5 m/s) for >= 1 s; the largest deceleration below 7.5 m/s exceeds the largest above it",
-        ("crosswalk_agent",), check_crosswalk_profile("crosswalk_agent", hold=True), tag="profile"),
+        ("crosswalk_agent_profile",), check_crosswalk_profile("crosswalk_agent_profile", hold=True), tag="profile"),
+    Row("5.12", "the same run: the speed profile's shape",
+        "\"initially, the vehicle maintains the set speed of 15 m/s\"; \"at lower speeds, the vehicle exhibits some "
+        "abrupt braking behavior\" (sec. 5.3.1)",
+        "15 m/s held (within 0.5 m/s) for >= 1 s; the largest deceleration below 7.5 m/s exceeds the largest above it",
+        ("crosswalk_agent",), check_crosswalk_profile("crosswalk_agent", hold=True), tag="step-stop-profile"),
+    Row("5.13", "times to zone of the ego and each pedestrian in the same run",
+        "MIL: \"the TTZ correspondence between the vehicle and the two pedestrians consistently remains above 4 "
+        "seconds and often exceeds 6 seconds\" (no red/orange points; sec. 5.3.1)",
+        "no sample with both TTZ < 4 s; both < 6 s in at most half the samples (per pedestrian; a road user that "
+        "does not reach the zone counts as never)",
+        ("crosswalk_agent_profile",), check_ttz("crosswalk_agent_profile", gap=False),
+        _report_png("crosswalk_agent_profile", "time_to_zone.png")),
     Row("5.13", "times to zone of the ego and each pedestrian in the same run",
         "MIL: \"the TTZ correspondence between the vehicle and the two pedestrians consistently remains above 4 "
         "seconds and often exceeds 6 seconds\" (no red/orange points; sec. 5.3.1)",
         "no sample with both TTZ < 4 s; both < 6 s in at most half the samples (per pedestrian; a road user that "
         "does not reach the zone counts as never)",
         ("crosswalk_agent",), check_ttz("crosswalk_agent", gap=False),
-        _report_png("crosswalk_agent", "time_to_zone.png")),
+        _report_png("crosswalk_agent", "time_to_zone.png"), tag="step-stop"),
+    Row("5.14", "the same crosswalk in real time (wall-clock 100 Hz: the rig's stand-in for HIL)",
+        "HIL: \"the trained model successfully tracks the desired speed profile and comes to a complete stop before "
+        "the crosswalk under real-time HIL simulation conditions\" (sec. 5.3.2)",
+        "a standstill short of the occupied crosswalk, never on it, the speed never rising again by more than 0.3 m/s",
+        ("crosswalk_agent_profile_realtime",), check_crosswalk_stop("crosswalk_agent_profile_realtime"),
+        _report_png("crosswalk_agent_profile_realtime", "speed.png")),
     Row("5.14", "the same crosswalk in real time (wall-clock 100 Hz: the rig's stand-in for HIL)",
         "HIL: \"the trained model successfully tracks the desired speed profile and comes to a complete stop before "
         "the crosswalk under real-time HIL simulation conditions\" (sec. 5.3.2)",
         "a standstill short of the occupied crosswalk, never on it, the speed never rising again by more than 0.3 m/s",
         ("crosswalk_agent_realtime",), check_crosswalk_stop("crosswalk_agent_realtime"),
-        _report_png("crosswalk_agent_realtime", "speed.png")),
+        _report_png("crosswalk_agent_realtime", "speed.png"), tag="step-stop"),
     Row("5.14", "the same real-time run: braking at low speed",
         "\"the agent exhibits a sudden increase in braking intensity at lower speeds\" (sec. 5.3.2)",
         "the largest deceleration below 7.5 m/s exceeds the largest above it",
-        ("crosswalk_agent_realtime",), check_crosswalk_profile("crosswalk_agent_realtime", hold=False), tag="profile"),
+        ("crosswalk_agent_profile_realtime",), check_crosswalk_profile("crosswalk_agent_profile_realtime", hold=False), tag="profile"),
+    Row("5.14", "the same real-time run: braking at low speed",
+        "\"the agent exhibits a sudden increase in braking intensity at lower speeds\" (sec. 5.3.2)",
+        "the largest deceleration below 7.5 m/s exceeds the largest above it",
+        ("crosswalk_agent_realtime",), check_crosswalk_profile("crosswalk_agent_realtime", hold=False), tag="step-stop-profile"),
+    Row("5.15", "times to zone in the real-time run",
+        "HIL: \"the TTZ difference between the pedestrian and the vehicle is also larger than 4 seconds most of time\" "
+        "(sec. 5.3.2)",
+        "|TTZ_ego - TTZ_pedestrian| > 4 s in more than half the samples, per pedestrian (one that does not reach "
+        "the zone: a gap larger than any bound)",
+        ("crosswalk_agent_profile_realtime",), check_ttz("crosswalk_agent_profile_realtime", gap=True),
+        _report_png("crosswalk_agent_profile_realtime", "time_to_zone.png")),
     Row("5.15", "times to zone in the real-time run",
         "HIL: \"the TTZ difference between the pedestrian and the vehicle is also larger than 4 seconds most of time\" "
         "(sec. 5.3.2)",
         "|TTZ_ego - TTZ_pedestrian| > 4 s in more than half the samples, per pedestrian (one that does not reach "
         "the zone: a gap larger than any bound)",
         ("crosswalk_agent_realtime",), check_ttz("crosswalk_agent_realtime", gap=True),
-        _report_png("crosswalk_agent_realtime", "time_to_zone.png")),
-    Row("5.16", "VVE closed loop (the plant plays the car through the RTK receiver model; pure pursuit + hocbf_qp): a "
+        _report_png("crosswalk_agent_realtime", "time_to_zone.png"), tag="step-stop"),
+    Row("5.16", "VVE closed loop (the plant plays the car through the RTK receiver model): the report's test, a "
+                "bicyclist standing in the ego's lane and a planned single lane change past it that pure pursuit "
+                "follows (vve_bicyclist_lane_change, 5 m/s); real (ENU) and virtual paths",
+        "(a) the real trajectory follows the reference \"though small tracking errors are present\"; (b) virtual: "
+        "\"the pure pursuit controller can successfully execute the single-lane change maneuver to avoid the "
+        "bicyclist obstacle\" (sec. 5.3.3)",
+        f"no collision, >= 2 m, route finished; within {VVE_TRACKING_LIMIT_M:g} m of the planned path; real and "
+        "virtual paths of equal length (0.1 %) and a constant yaw offset (0.05 deg)",
+        ("vve_closed_loop_lane_change",), check_5_16_lane_change,
+        _report_png("vve_closed_loop_lane_change", "vve_paths.png")),
+    Row("5.16", "VVE closed loop with the safety filter doing the avoiding (pure pursuit + hocbf_qp): a "
                 "bicyclist stopped at the lane edge ahead (fig4_16_static_obstacle); real (ENU) and virtual paths",
         "(a) the real trajectory follows the reference \"though small tracking errors are present\"; (b) virtual: "
         "\"the pure pursuit controller can successfully execute the single-lane change maneuver to avoid the "
         "bicyclist obstacle\" (sec. 5.3.3)",
         "no collision, >= 2 m, route finished; the ego leaves its path by >= 2 m and is back within 0.3 m; real and "
         "virtual paths of equal length (0.1 %) and a constant yaw offset (0.05 deg)",
-        ("vve_closed_loop_fig4_16",), check_5_16_closed_loop, _report_png("vve_closed_loop_fig4_16", "vve_paths.png")),
+        ("vve_closed_loop_fig4_16",), check_5_16_closed_loop, _report_png("vve_closed_loop_fig4_16", "vve_paths.png"),
+        tag="fig4_16"),
     Row("5.16", "VVE replay of a real car drive (RTKLIB, RTK fixed, 1 Hz) in fars145: open loop, the recorded car "
                 "cannot react",
         "real and virtual trajectories of the same drive (sec. 5.3.3, fig. 5.16 (a), (b))",
         "real and virtual paths of equal length (0.1 %) and a constant yaw offset (0.05 deg)",
         ("vve_replay_fars145",), check_5_16_replay, _report_png("vve_replay_fars145", "vve_paths.png"), tag="replay"),
-    Row("5.17", "yaw history of the VVE closed-loop run above",
+    Row("5.17", "yaw history of the report's VVE test above (vve_bicyclist_lane_change)",
         "\"the vehicle heading remains relatively stable for most of the time, except for a significant change "
         "between approximately 17 s and 21 s\", steady again after the lane change (sec. 5.3.3)",
-        "the yaw is more than 2 deg off its start value only within [15, 23] s, for at most 6 s, and steady over the "
-        "last 1 s",
-        ("vve_closed_loop_fig4_16",), check_5_17, _report_png("vve_closed_loop_fig4_16", "vve_yaw.png"),
+        "the yaw (a 1 s moving median) is more than 2 deg off its start value only within [15, 23] s, for at most "
+        "6 s, and steady over the last 1 s",
+        ("vve_closed_loop_lane_change",), check_5_17("vve_closed_loop_lane_change"),
+        _report_png("vve_closed_loop_lane_change", "vve_yaw.png"),
+        context="The scenario's lane change is placed at 17-21 s (its TOML header): the report gives the window, "
+                "not the geometry."),
+    Row("5.17", "yaw history of the fig4_16 VVE run (the filter steering round the bicyclist)",
+        "as above (sec. 5.3.3)",
+        "as above",
+        ("vve_closed_loop_fig4_16",), check_5_17("vve_closed_loop_fig4_16"), _report_png("vve_closed_loop_fig4_16", "vve_yaw.png"),
+        tag="fig4_16",
         context="The rig's scenario puts the bicyclist 60 m ahead of an ego at 10 m/s; the report's drive timeline "
                 "is not given."),
 ]

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 from rig.summary.bus_members import actuation_problems, bus_members
 from rig.summary.links import can_bus_load, link_checks, link_table, mark_unreceived
-from rig.summary.text import format_summary
+from rig.summary.text import format_summary, safety_words
 from rig.summary.verdict import rig_problems, verdict_and_reason, vve_summary
 
-__all__ = ["build_summary", "format_summary", "can_bus_load"]
+__all__ = ["build_summary", "format_summary", "can_bus_load", "safety_words"]
 
 
 def _timing(sup, sim_s: float, wall_total_s: float, reports: dict) -> dict:
@@ -54,6 +54,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
     return {
         "scenario": sup.scenario.name, "run_dir": str(sup.run_dir),
         "time_mode": "realtime" if sup.opts.realtime else "lockstep", "safety": sup.opts.safety,
+        "safety_controller": sup.scenario.ecu.safety if sup.opts.safety else "none",
         "plant": {"tyre_wheel_model": sup.scenario.plant.tyre_wheel_model},
         "verdict": verdict, "reason": reason,
         "error_detected_monotonic_ns": sup.error_detected_ns,

@@ -11,11 +11,19 @@ def _num(v, unit: str) -> str:
     return "-" if v is None else f"{v:.2f} {unit}"
 
 
+def safety_words(on: bool, controller: str | None) -> str:
+    """"safety filter on", "safety filter OFF" (--no-safety), or, when the scenario itself has none
+    (``[ecu] safety = "none"``), "no safety filter (scenario)"."""
+    if not on:
+        return "safety filter OFF"
+    return "no safety filter (scenario)" if controller == "none" else "safety filter on"
+
+
 def _head(s: dict) -> list[str]:
     d = s["min_distance_m"]
     lines = [
         "=" * RULE,
-        f" {s['scenario']}  {s['time_mode']}  safety filter {'on' if s['safety'] else 'OFF'}   "
+        f" {s['scenario']}  {s['time_mode']}  {safety_words(s['safety'], s.get('safety_controller'))}   "
         f"VERDICT: {s['verdict'].upper()}",
         f" {s['reason']}",
     ]

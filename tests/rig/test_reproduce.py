@@ -37,6 +37,17 @@ def test_heading_change_window_holds_for_a_change_between_17_and_21_s():
     assert 17.0 <= c.numbers["yaw_change_start_s"] < c.numbers["yaw_change_end_s"] <= 21.0
 
 
+def test_heading_change_window_sees_through_fix_noise_with_its_moving_median():
+    """The VVE yaw of a 5 m/s run comes from 10 Hz fixes with 1.5 cm of noise (about +-2 deg): raw,
+    the noise alone leaves the 2 deg band; a 1 s moving median keeps the change and drops the noise."""
+    t, yaw = _yaw_with_change(17.0, 21.0)
+    noisy = yaw + np.radians(1.2) * np.random.default_rng(3).standard_normal(len(t))
+    assert not cr.heading_change_in_window(t, noisy, (15.0, 23.0)).ok
+    c = cr.heading_change_in_window(t, noisy, (15.0, 23.0), median_s=1.0)
+    assert c.ok, c
+    assert 16.5 <= c.numbers["yaw_change_start_s"] < c.numbers["yaw_change_end_s"] <= 21.5
+
+
 def test_heading_change_window_fails_for_an_early_long_or_unfinished_change():
     t, yaw = _yaw_with_change(4.0, 8.0)
     early = cr.heading_change_in_window(t, yaw, (15.0, 23.0))

@@ -108,3 +108,20 @@ def test_a_recorded_actor_is_where_its_recording_was():
     with pytest.raises(ValueError, match="path_times_s"):
         RecordedActor(ActorSpec(8, "pedestrian", pts, 1.0, 0.6, 0.6, Trigger("time", 0.0),
                                 path_times_s=(0.0, 1.0, 0.5, 2.0, 3.0)), Polyline(((0, 0), (1, 0))))
+
+
+def test_the_reports_vve_test_follows_the_planned_lane_change_past_the_bicyclist(tmp_path, rig):
+    """Figs. 5.16-5.17 (vve_bicyclist_lane_change): pure pursuit, in VVE closed loop, follows the
+    planned single lane change past a bicyclist standing in the ego's lane; the virtual ego's yaw
+    (from the RTK fixes) changes only between about 17 and 21 s."""
+    from rig.reproduce.criteria import heading_change_in_window
+    from rig.report import load_vve, load_run
+    run = rig.up(tmp_path / "vl", "--scenario", "vve_bicyclist_lane_change", "--vve", "--closed-loop")
+    assert run.returncode == 0, run.stderr[-2000:]
+    s = run.summary
+    assert s["verdict"] == "pass" and not s["collision"] and s["min_distance_m"] >= 2.0 and s["ego_finished"]
+    assert s["safety_controller"] == "none" and abs(s["lateral"]["max_abs_error_m"]) <= 0.5
+    ego = load_vve(load_run(run.out)).ego
+    chk = heading_change_in_window(ego.t_s, ego.yaw_rad, (15.0, 23.0), median_s=1.0)
+    print(f"\n[vve] report's lane change: {chk.value}; max lateral error {s['lateral']['max_abs_error_m']:.3f} m")
+    assert chk.ok, chk.why

@@ -98,3 +98,50 @@ def test_random_episodes_are_busy_or_clear_with_the_requested_share():
         _, info = env.reset(seed=s)
         assert info["pedestrians_on_crosswalk"] == info["busy"]
     assert all(CrosswalkBrakeEnv(busy_probability=1.0).reset(seed=s)[1]["busy"] for s in range(5))
+
+
+def test_with_the_braking_profile_a_stop_follows_it_to_the_stop_point():
+    """stop_profile = "constant_decel": the ECU slot's profile (ecu.braking_profile), anchored at the
+    first stop: the speed stays on v = min(v0, sqrt(2 a d)) (a = 1.5 m/s^2, or what the distance left
+    needs) and the ego stands with its front 6 m before the near edge, where the step stop stands
+    wherever the speed PI's step response ends."""
+    from ecu.braking_profile import constant_decel_speed_mps
+    env = CrosswalkBrakeEnv(safety=False, stop_profile="constant_decel")
+    env.reset(seed=0)
+    env.set_situation(True, BUSY)
+    d0 = env.s_near - 6.0 - env._s_front()
+    a = max(1.5, 15.0 ** 2 / (2.0 * d0))            # the profile's deceleration (the stop comes late for 1.5)
+    worst = 0.0
+    while True:
+        _, _, term, trunc, info = env.step(STOP)
+        d = info["distance_to_crosswalk_m"] - 6.0
+        worst = max(worst, abs(info["speed_mps"] - constant_decel_speed_mps(d, 15.0, a)))
+        if term or trunc:
+            break
+    assert info["success"] and info["stopped_before_crosswalk"]
+    assert info["distance_to_crosswalk_m"] == pytest.approx(6.0, abs=0.3)
+    assert worst < 1.0                                # the speed PI follows the profile within 1 m/s
+    _, step_infos, _, _ = _episode(True, always(STOP))
+    assert abs(step_infos[-1]["distance_to_crosswalk_m"] - 6.0) > 1.0   # the step stop ends elsewhere
+
+
+def test_a_go_drops_the_profile_and_the_next_stop_anchors_a_new_one():
+    env = CrosswalkBrakeEnv(safety=False, stop_profile="constant_decel")
+    env.reset(seed=0)
+    env.set_situation(True, BUSY)
+    env.step(STOP)
+    first = env._profile
+    assert first is not None and first.start_speed_mps == pytest.approx(15.0, abs=0.2)
+    env.step(STOP)
+    assert env._profile is first                      # kept while the agent says stop
+    env.step(GO)
+    assert env._profile is None
+    env.step(STOP)
+    assert env._profile is not None and env._profile is not first
+
+
+def test_bad_profile_settings():
+    with pytest.raises(ValueError, match="stop_profile"):
+        CrosswalkBrakeEnv(stop_profile="smooth")
+    with pytest.raises(ValueError, match="stop_decel_mps2"):
+        CrosswalkBrakeEnv(stop_decel_mps2=0.0)
