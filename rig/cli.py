@@ -22,7 +22,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
                          progress=not args.quiet, lateral=args.lateral,
                          impairment=impairment_from_args(args), rate_scale=args.rate_scale,
                          vve=vve_from_args(args), deployment=args.deployment, allow_network=args.allow_network,
-                         lockstep_barrier=args.lockstep_barrier)
+                         lockstep_barrier=args.lockstep_barrier,
+                         occlusion=None if args.occlusion is None else args.occlusion == "on")
         return up(opts)
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
@@ -213,11 +214,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from ecu.learning.evaluate import EvalOptions, evaluate
     from ecu.learning.model_card import format_table
+    from ecu.learning.train import parse_env_kwargs
     try:
         res = evaluate(EvalOptions(task=args.task, weights=args.weights, episodes=args.episodes, seed0=args.seed0,
                                    cbf=not args.no_cbf, out=args.out, replace=args.replace,
                                    update_card=args.update_card,
-                                   progress=not args.quiet))
+                                   progress=not args.quiet, env=parse_env_kwargs(args.env)))
     except (RigError, ValueError) as exc:
         print(f"rig eval: {exc}", file=sys.stderr)
         return 2
@@ -245,7 +247,7 @@ def _add_learning_parsers(sub) -> None:
                    help="override one agent setting, e.g. eps_decay_steps=50000 or hidden=64,64 (repeatable)")
     t.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                    help="a setting of the training environment, e.g. time_limit_s=40 (repeatable; "
-                        "rig eval uses the task's defaults)")
+                        "rig eval uses the task's defaults unless given the same --env)")
     t.add_argument("--checkpoint-every", type=int, default=50_000, metavar="STEPS", help="default 50000")
     t.add_argument("--eval-episodes", type=int, default=0, metavar="N",
                    help="evaluate the final policy on N held-out seeds for the model card (default: no)")
@@ -259,6 +261,9 @@ def _add_learning_parsers(sub) -> None:
     e.add_argument("--no-cbf", action="store_true", help="make the env with cbf=False (no CBF-QP layer)")
     e.add_argument("--out", type=Path, default=None,
                    help="results JSON (default: runs/eval-TASK-TIME/eval_[no_]cbf.json; never over a tracked file)")
+    e.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                   help="a setting of the environment over the task's defaults, e.g. stop_profile=constant_decel "
+                        "for an agent trained with it (repeatable)")
     e.add_argument("--update-card", action="store_true", help="add the result to the model card by the weights")
     e.add_argument("--replace", action="store_true", help="overwrite an existing --out file")
     e.add_argument("--quiet", action="store_true", help="no progress line")
@@ -288,6 +293,9 @@ def _add_up_parser(sub) -> None:
     u.add_argument("--can-port", type=int, default=None, help="server port for network CAN interfaces")
     u.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     u.add_argument("--lateral", default=None, help="lateral controller (overrides the scenario's ecu.lateral)")
+    u.add_argument("--occlusion", choices=["on", "off"], default=None,
+                   help="the sensor's occlusion by the map's occluders and the other actors (overrides the "
+                        "scenario's [sensor] occlusion; off: every actor in range and field of view is seen)")
     u.add_argument("--quiet", action="store_true", help="no progress line")
     u.add_argument("--deployment", type=Path, default=None, metavar="FILE",
                    help="which host each process runs on (TOML: [hosts.NAME] address, launch; [processes]); "

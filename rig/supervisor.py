@@ -72,6 +72,7 @@ class UpOptions:
     seed: int | None = None
     progress: bool = True
     lateral: str | None = None                          # overrides the scenario's ecu.lateral
+    occlusion: bool | None = None                       # overrides the scenario's [sensor] occlusion
     impairment: dict = field(default_factory=dict)      # link -> ImpairmentSpec.to_dict()
     rate_scale: int = 1                                 # every periodic message sent this many times per cycle
     vve: VveOptions | None = None                     # VVE mode: a recorded GNSS trace plays the car
@@ -116,6 +117,9 @@ class Supervisor:
             _check_lateral_option(opts.lateral)
             self.scenario = dataclasses.replace(
                 self.scenario, ecu=dataclasses.replace(self.scenario.ecu, lateral=opts.lateral))
+        if opts.occlusion is not None:
+            self.scenario = dataclasses.replace(
+                self.scenario, sensor=dataclasses.replace(self.scenario.sensor, occlusion=opts.occlusion))
         self._check_controllers()
         if opts.out is not None:
             check_output_dir(opts.out, "run", opts.replace)

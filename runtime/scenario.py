@@ -59,11 +59,21 @@ class Crosswalk:
 
 
 @dataclass(frozen=True)
+class OccluderSpec:
+    """Something the sensor cannot see through (a parked car, a building, a wall): a polygon in the
+    map frame, drawn in ``[map] occluders`` as a ``box`` (centre, yaw, length, width) or a
+    ``polygon`` (its corners in order)."""
+    name: str
+    polygon_m: tuple[tuple[float, float], ...]
+
+
+@dataclass(frozen=True)
 class MapSpec:
     lanes: tuple[Lane, ...]
     intersections: tuple[Intersection, ...] = ()
     stop_signs: tuple[StopSign, ...] = ()
     crosswalks: tuple[Crosswalk, ...] = ()
+    occluders: tuple[OccluderSpec, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -106,6 +116,19 @@ class SensorSpec:
     fov_deg: float = 120.0
     rate_hz: float = 20.0
     mount_x_m: float = 2.4
+    # occlusion (virtual_env.occlusion): the map's occluders and the other actors hide an actor
+    # unless at least min_visible_fraction of its silhouette is in sight; off, every actor in
+    # range and field of view is seen (the ideal object list of the rig's first scenarios)
+    occlusion: bool = False
+    min_visible_fraction: float = 0.25
+    # the detection model (virtual_env.sensor): all off by default, the ideal object list
+    detection_probability: float = 1.0     # a visible actor is reported with this probability, each frame
+    position_noise_std_m: float = 0.0      # Gaussian on the reported x and y
+    velocity_noise_std_mps: float = 0.0    # Gaussian on the reported vx and vy
+    misclassification_probability: float = 0.0   # a report's kind is another kind
+    false_positives_per_s: float = 0.0     # phantom objects in range and field of view (Poisson)
+    latency_s: float = 0.0                 # a frame reaches the object list this much later ...
+    latency_jitter_s: float = 0.0          # ... plus U(0, jitter), in order
 
 
 @dataclass(frozen=True)
@@ -275,7 +298,7 @@ class _Loader:
         head = self.get(doc, "", "scenario", dict)
         self.check_keys(head, "scenario", {"name", "title", "description", "seed", "catalogue"})
         m = self.get(doc, "", "map", dict)
-        self.check_keys(m, "map", {"lanes", "intersections", "stop_signs", "crosswalks"})
+        self.check_keys(m, "map", {"lanes", "intersections", "stop_signs", "crosswalks", "occluders"})
         lanes = []
         for i, lane in enumerate(self.get(m, "map", "lanes", list)):
             w = f"map.lanes[{i}]"
@@ -309,13 +332,15 @@ class _Loader:
             walks.append(Crosswalk(self.point(self.get(c, w, "start", list), f"{w}.start"),
                                    self.point(self.get(c, w, "end", list), f"{w}.end"),
                                    self.positive(self.get(c, w, "width_m", float, 3.0), f"{w}.width_m")))
+        occluders = tuple(self.occluder(o, f"map.occluders[{i}]")
+                          for i, o in enumerate(self.get(m, "map", "occluders", list, [])))
         return Scenario(
             name=self.get(head, "scenario", "name", str),
             title=self.get(head, "scenario", "title", str),
             description=self.get(head, "scenario", "description", str, ""),
             path=self.path,
             seed=self.get(head, "scenario", "seed", int, 1),
-            map=MapSpec(tuple(lanes), tuple(inters), tuple(signs), tuple(walks)),
+            map=MapSpec(tuple(lanes), tuple(inters), tuple(signs), tuple(walks), occluders),
             ego=self.ego(self.get(doc, "", "ego", dict)),
             actors=tuple(self.actor(a, f"actors[{i}]") for i, a in enumerate(self.get(doc, "", "actors", list, []))),
             sensor=self.sensor(self.get(doc, "", "sensor", dict, {})),
@@ -410,14 +435,58 @@ class _Loader:
                                             f"{w}.conflict_radius_m"),
         )
 
+    def occluder(self, o: Any, w: str) -> OccluderSpec:
+        self.table(o, w)
+        self.check_keys(o, w, {"name", "box", "polygon"})
+        name = self.get(o, w, "name", str)
+        if ("box" in o) == ("polygon" in o):
+            self.fail(w, "give either box = { x_m, y_m, yaw_rad, length_m, width_m } or polygon = [[x_m, y_m], ...]")
+        if "box" in o:
+            b, bw = self.get(o, w, "box", dict), f"{w}.box"
+            self.check_keys(b, bw, {"x_m", "y_m", "yaw_rad", "length_m", "width_m"})
+            x, y = self.get(b, bw, "x_m", float), self.get(b, bw, "y_m", float)
+            yaw = self.get(b, bw, "yaw_rad", float, 0.0)
+            hl = 0.5 * self.positive(self.get(b, bw, "length_m", float), f"{bw}.length_m")
+            hw = 0.5 * self.positive(self.get(b, bw, "width_m", float), f"{bw}.width_m")
+            c, s_ = math.cos(yaw), math.sin(yaw)
+            pts = tuple((x + c * dl - s_ * dw, y + s_ * dl + c * dw)
+                        for dl, dw in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)))
+            return OccluderSpec(name, pts)
+        pts = self.polyline(o, w, "polygon")
+        if len(pts) < 3:
+            self.fail(f"{w}.polygon", f"expected at least 3 corners, got {len(pts)}")
+        if pts[0] == pts[-1]:
+            pts = pts[:-1]   # a closed ring written out: the same polygon
+        area2 = sum(a[0] * b[1] - b[0] * a[1] for a, b in zip(pts, pts[1:] + pts[:1]))
+        if abs(area2) < 1e-9:
+            self.fail(f"{w}.polygon", "has no area (its corners lie on one line)")
+        return OccluderSpec(name, pts)
+
     def sensor(self, s: dict) -> SensorSpec:
-        self.check_keys(s, "sensor", {"range_m", "fov_deg", "rate_hz", "mount_x_m"})
+        model = ("detection_probability", "position_noise_std_m", "velocity_noise_std_mps",
+                 "misclassification_probability", "false_positives_per_s", "latency_s", "latency_jitter_s")
+        self.check_keys(s, "sensor", {"range_m", "fov_deg", "rate_hz", "mount_x_m", "occlusion",
+                                      "min_visible_fraction", *model})
         d = SensorSpec()
         spec = SensorSpec(
             range_m=self.positive(self.get(s, "sensor", "range_m", float, d.range_m), "sensor.range_m"),
             fov_deg=self.positive(self.get(s, "sensor", "fov_deg", float, d.fov_deg), "sensor.fov_deg"),
             rate_hz=self.positive(self.get(s, "sensor", "rate_hz", float, d.rate_hz), "sensor.rate_hz"),
-            mount_x_m=self.get(s, "sensor", "mount_x_m", float, d.mount_x_m))
+            mount_x_m=self.get(s, "sensor", "mount_x_m", float, d.mount_x_m),
+            occlusion=self.get(s, "sensor", "occlusion", bool, d.occlusion),
+            min_visible_fraction=self.get(s, "sensor", "min_visible_fraction", float, d.min_visible_fraction),
+            **{k: self.get(s, "sensor", k, float, getattr(d, k)) for k in model})
+        for k in model:
+            if getattr(spec, k) < 0.0:
+                self.fail(f"sensor.{k}", f"must be >= 0, got {getattr(spec, k)}")
+        for k in ("detection_probability", "misclassification_probability"):
+            if getattr(spec, k) > 1.0:
+                self.fail(f"sensor.{k}", f"is a probability, must be in [0, 1], got {getattr(spec, k)}")
+        if spec.latency_s + spec.latency_jitter_s > 10.0:
+            self.fail("sensor.latency_s", f"latency plus jitter must be <= 10 s, got "
+                                          f"{spec.latency_s + spec.latency_jitter_s}")
+        if not 0.0 < spec.min_visible_fraction <= 1.0:
+            self.fail("sensor.min_visible_fraction", f"must be in (0, 1], got {spec.min_visible_fraction}")
         if spec.fov_deg > 360:
             self.fail("sensor.fov_deg", f"must be <= 360, got {spec.fov_deg}")
         ratio = 100.0 / spec.rate_hz  # inf for a rate below 5.6e-307 (found by fuzzing/fuzz_decoders.py scenario)
@@ -467,7 +536,8 @@ class _Loader:
                         tuple(Intersection(tuple(i["center_m"]), tuple(i["size_m"])) for i in m["intersections"]),
                         tuple(StopSign(tuple(s["position_m"]), s["facing_yaw_rad"], s["lane_id"]) for s in m["stop_signs"]),
                         tuple(Crosswalk(tuple(c["start_m"]), tuple(c["end_m"]), c["width_m"])
-                              for c in m.get("crosswalks", []))),
+                              for c in m.get("crosswalks", [])),
+                        tuple(OccluderSpec(o["name"], tup(o["polygon_m"])) for o in m.get("occluders", []))),
             ego=EgoSpec(Pose(**d["ego"]["start"]), d["ego"]["start_speed_mps"], tup(d["ego"]["route_m"]),
                         d["ego"]["speed_mps"], d["ego"]["length_m"], d["ego"]["width_m"]),
             actors=tuple(ActorSpec(a["actor_id"], a["kind"], tup(a["path_m"]), a["speed_mps"], a["length_m"],

@@ -48,6 +48,7 @@ __all__ = [
     "time_to_reach_polygon_s",
     "time_to_reach_disc_s",
     "footprints_as_array",
+    "corners_many",
     "footprints_intersect_many",
     "footprint_distance_many_m",
     "time_to_collision_many_s",
@@ -351,7 +352,7 @@ def footprints_as_array(footprints: Sequence[Footprint] | np.ndarray) -> np.ndar
     return np.array([(f.x_m, f.y_m, f.yaw_rad, f.length_m, f.width_m) for f in footprints])
 
 
-def _corners_many(arr: np.ndarray) -> np.ndarray:
+def corners_many(arr: np.ndarray) -> np.ndarray:
     """(N, 4, 2) corners in the order of :meth:`Footprint.corners`."""
     c, s = np.cos(arr[:, 2]), np.sin(arr[:, 2])
     hl, hw = 0.5 * arr[:, 3], 0.5 * arr[:, 4]
@@ -396,7 +397,7 @@ def footprint_distance_many_m(a: Footprint, others) -> np.ndarray:
     _, _, s, r = _sat_terms_many(a, arr)
     gap = np.max(np.abs(s) - r, axis=1)
     ca = np.array(_corners(a))                      # (4, 2)
-    cb = _corners_many(arr)                         # (N, 4, 2)
+    cb = corners_many(arr)                         # (N, 4, 2)
     ca_next = np.roll(ca, -1, axis=0)
     cb_next = np.roll(cb, -1, axis=1)
     # vertices of a against edges of b: (N, 4 vertices, 4 edges)

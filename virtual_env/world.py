@@ -24,7 +24,8 @@ from transport.udp_codec import ObjectRecord
 from virtual_env.actors import Polyline, ScriptedActor, make_actor
 from virtual_env.geometry import Footprint, footprints_intersect
 from virtual_env.metrics import DiscZone, RunMetrics
-from virtual_env.sensor import VirtualSensor
+from virtual_env.occlusion import Occluder
+from virtual_env.sensor import PHANTOM_ID_BASE, VirtualSensor
 
 VRU_KINDS = ("pedestrian", "bicyclist")
 STOPPED_SPEED_MPS = 0.1  # the ego "stopped" (speed_pi's standstill)
@@ -68,8 +69,24 @@ class World:
         self.route = Polyline(scenario.ego.route_m)
         self.actors = [make_actor(a, self.route) for a in scenario.actors]
         s = scenario.sensor
+        # occlusion on: the map's occluders and the other actors hide what is behind them
+        occluders = [Occluder(o.name, np.array(o.polygon_m)) for o in scenario.map.occluders] if s.occlusion else []
         self.sensor = VirtualSensor(range_m=s.range_m, fov_deg=s.fov_deg, mount_x_m=s.mount_x_m,
-                                    rng=np.random.default_rng(seed))
+                                    rng=np.random.default_rng(seed), occluders=occluders,
+                                    actors_occlude=s.occlusion, min_visible_fraction=s.min_visible_fraction,
+                                    detection_probability=s.detection_probability,
+                                    position_noise_std_m=s.position_noise_std_m,
+                                    velocity_noise_std_mps=s.velocity_noise_std_mps,
+                                    misclassification_probability=s.misclassification_probability,
+                                    false_positives_per_s=s.false_positives_per_s, frame_period_s=1.0 / s.rate_hz)
+        # detection latency: frames wait here (release time, detections), in order; the jitter has its
+        # own generator, so switching it on does not change what the sensor draws
+        self.latency_s, self.latency_jitter_s = s.latency_s, s.latency_jitter_s
+        self._latency_rng = np.random.default_rng([seed, 1])
+        self._pending: list[tuple[float, list[ObjectRecord]]] = []
+        # actor id -> when and how far away it first entered the object list, how many spells in it
+        # (seen, hidden, seen again) and when the last spell began
+        self.first_detected: dict[int, dict] = {}
         self.sensor_every = int(round(1.0 / (s.rate_hz * dt_s)))
         self.metrics = RunMetrics(pass_min_distance_m=scenario.pass_criteria.min_distance_m)
         st = scenario.ego.start
@@ -144,8 +161,31 @@ class World:
                 self.finished = True
                 out.events.append(("ego_finished", {"t_s": t_s, "progress_m": self.progress_m}))
         if frame % self.sensor_every == 0:
-            out.detections = self.sensor.detect(
+            measured = self.sensor.detect(
                 ego_fp, [(a.spec.actor_id, a.spec.kind, self.actor_footprint(a), *a.velocity()) for a in self.actors])
+            if self.latency_s > 0.0 or self.latency_jitter_s > 0.0:
+                delay = self.latency_s + (self._latency_rng.uniform(0.0, self.latency_jitter_s)
+                                          if self.latency_jitter_s > 0.0 else 0.0)
+                release = max(t_s + delay, self._pending[-1][0] if self._pending else -math.inf)   # in order
+                self._pending.append((release, measured))
+            else:
+                out.detections = measured
+        if self._pending and self._pending[0][0] <= t_s + 1e-9:
+            while self._pending and self._pending[0][0] <= t_s + 1e-9:   # the newest frame that is due
+                out.detections = self._pending.pop(0)[1]
+        if out.detections is not None:
+            period_s = self.sensor_every * self.dt_s
+            for d in out.detections:
+                if d.object_id >= PHANTOM_ID_BASE:   # a false positive: counted by the sensor, not tracked here
+                    continue
+                dist = math.hypot(d.x_m - ego_fp.x_m, d.y_m - ego_fp.y_m)
+                seen = self.first_detected.get(d.object_id)
+                if seen is None:
+                    seen = self.first_detected[d.object_id] = {
+                        "t_s": t_s, "distance_m": dist, "ego_speed_mps": self.ego.speed_mps, "spells": 0}
+                if seen["spells"] == 0 or t_s - seen["last_t_s"] > 1.5 * period_s:   # in sight again
+                    seen.update(spells=seen["spells"] + 1, since_t_s=t_s, since_distance_m=dist)
+                seen["last_t_s"] = t_s
         self.done = (self.finished or self.diverged
                      or (self.collision_with is not None and self.sc.end.stop_on_collision))
         out.done = self.done
@@ -196,4 +236,8 @@ class World:
                 "lateral": {"max_abs_error_m": self.max_abs_lateral_error_m,
                             "rms_error_m": math.sqrt(self._lat_sq_sum / self._lat_n) if self._lat_n else None,
                             "diverged": self.diverged},
-                "vru": {str(v["actor_id"]): {**v, "min_time_to_zone_gap_s": v["min_ttz_gap_s"]} for v in m["vrus"]}}
+                "vru": {str(v["actor_id"]): {**v, "min_time_to_zone_gap_s": v["min_ttz_gap_s"],
+                                             "first_detected": self.first_detected.get(v["actor_id"])}
+                        for v in m["vrus"]},
+                "occlusion": self.sensor.actors_occlude, "occluders": len(self.sensor.occluders),
+                "false_positives": self.sensor.false_positives}

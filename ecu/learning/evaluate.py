@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,8 @@ class EvalOptions:
     timing: bool = True              # measure numpy and torch time per decision on the episodes' observations
     update_card: bool = False        # add the summary to the model card beside the weights
     progress: bool = True
+    env: dict = field(default_factory=dict)   # settings of the environment over the task's (--env), e.g. the
+                                              # stop profile an agent was trained with
 
     def __post_init__(self) -> None:
         if self.episodes <= 0:
@@ -63,7 +65,7 @@ def evaluate(opts: EvalOptions) -> dict[str, Any]:
     layer = "cbf" if opts.cbf else "no_cbf"
     out = Path(opts.out) if opts.out is not None else default_out(opts.task, layer)
     check_output_file(out, opts.replace)  # before the episodes run, not after
-    env_kwargs = layer_kwargs(opts.task, opts.cbf)
+    env_kwargs = {**layer_kwargs(opts.task, opts.cbf), **opts.env}
     env = make_env(opts.task, **env_kwargs)
     rows: list[dict[str, Any]] = []
     seen: list[np.ndarray] = []

@@ -302,11 +302,28 @@ def _last_episodes(ctx: Context, train_key: str, card_key: str) -> tuple[dict, s
         stats = {"mean_reward": num("reward"), "mean_steps": num("steps"), "success_rate": num("success"),
                  "collision_rate": num("collision"), "episodes": len(eps), "steps": int(float(eps[-1]["end_step"]))}
         return stats, _measured(ctx, train_key), eps
-    card = ctx.data(card_key)
+    card, folder = ctx.data(card_key), _artefact_folder(ctx, card_key)
     tr = card["training"]
     stats = {**tr["last_100_episodes"], "episodes": tr["episodes"], "steps": tr["steps"]}
-    return stats, (f"read from the shipped artefact ecu/policies/{card['task']}/model_card.json "
-                   f"(`{card.get('command', '')}`)"), None
+    eps = None
+    if (folder / "episodes.csv").is_file():   # shipped with the artefacts trained to the report's schedule
+        with open(folder / "episodes.csv", newline="") as f:
+            eps = list(csv.DictReader(f))
+    return stats, (f"read from the shipped artefact {_rel(folder)}/model_card.json "
+                   f"(`{card.get('command', '')}`)"), eps
+
+
+def _artefact_folder(ctx: Context, card_key: str) -> Path:
+    """The shipped agent's folder (ecu/policies/NAME: NAME may differ from the task it was trained on)."""
+    return ctx.result(card_key).source.folder
+
+
+def _rel(folder: Path) -> str:
+    from .sources import REPO
+    try:
+        return str(folder.relative_to(REPO))
+    except ValueError:
+        return str(folder)
 
 
 def check_4_11_reward(train_key: str, card_key: str):
@@ -329,8 +346,7 @@ def _reward_at_end(ctx: Context, train_key: str, card_key: str) -> Outcome:
 def _greedy_eval(ctx: Context, train_key: str, card_key: str) -> str:
     """The greedy policy's evaluation beside the training curve (training episodes explore at epsilon
     0.05 to the end, and each exploring move into a wall or the obstacle costs -300)."""
-    from .sources import POLICIES
-    folder = ctx.result(train_key).out if ctx.retrain and ctx.has(train_key) else POLICIES / ctx.data(card_key)["task"]
+    folder = ctx.result(train_key).out if ctx.retrain and ctx.has(train_key) else _artefact_folder(ctx, card_key)
     try:
         ev = json.loads((folder / "eval_cbf.json").read_text())["summary"]
     except (OSError, ValueError, KeyError):
@@ -348,13 +364,12 @@ def check_4_11_loss_q(train_key: str, card_key: str):
 
 def _loss_q(ctx: Context, train_key: str, card_key: str) -> Outcome:
     import csv
-    from .sources import POLICIES
     if ctx.retrain and ctx.has(train_key):
         path, source = ctx.result(train_key).out / "learning.csv", _measured(ctx, train_key)
     else:
         card = ctx.data(card_key)
-        path = POLICIES / card["task"] / "learning.csv"
-        source = f"read from the shipped artefact ecu/policies/{card['task']}/learning.csv (`{card.get('command', '')}`)"
+        path = _artefact_folder(ctx, card_key) / "learning.csv"
+        source = f"read from the shipped artefact {_rel(path.parent)}/learning.csv (`{card.get('command', '')}`)"
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     step = np.array([float(r["env_step"]) for r in rows])
@@ -479,11 +494,10 @@ def _compose(paths: list, titles: list[str], out, suptitle: str):
 
 def _curves_picture(train_key: str, card_key: str, names: tuple[str, ...], what: str):
     def draw(ctx: Context, row: Row):
-        from .sources import POLICIES
         if ctx.retrain and ctx.has(train_key):
             folder, src = ctx.result(train_key).out, "rig train (this run)"
         else:
-            folder, src = POLICIES / ctx.data(card_key)["task"], "shipped artefact"
+            folder, src = _artefact_folder(ctx, card_key), "shipped artefact"
         return _compose([folder / f"{n}.png" for n in names], list(names), ctx.out / "figures" / row.picture_name,
                         f"{what}: {folder.name} ({src})")
     return draw

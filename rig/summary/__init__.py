@@ -35,6 +35,16 @@ def _deployment(sup) -> dict:
                       for p in [*sup.procs, "supervisor"]}}
 
 
+def _sensor_model(spec, world: dict) -> dict | None:
+    """The detection model's settings where any is not ideal, and the false positives it made."""
+    from runtime.scenario import SensorSpec
+    ideal = SensorSpec()
+    keys = ("detection_probability", "position_noise_std_m", "velocity_noise_std_mps", "misclassification_probability",
+            "false_positives_per_s", "latency_s", "latency_jitter_s")
+    set_ = {k: getattr(spec, k) for k in keys if getattr(spec, k) != getattr(ideal, k)}
+    return {**set_, "false_positives": world.get("false_positives", 0)} if set_ else None
+
+
 def build_summary(sup, wall_total_s: float) -> dict:
     """``summary.json`` of the run the supervisor ``sup`` ran (its reports, options and timing)."""
     reports = sup.reports
@@ -61,6 +71,8 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "collision": bool(world.get("collision", False)), "min_distance_m": world.get("min_distance_m"),
         "ego_finished": bool(world.get("finished", False)),
         "vru": world.get("vru", {}),
+        "occlusion": bool(world.get("occlusion")), "occluders": world.get("occluders", 0),
+        "sensor_model": _sensor_model(sup.scenario.sensor, world),
         "crosswalks": world.get("crosswalks", []),
         "lateral": world.get("lateral", {}),
         **_timing(sup, sim_s, wall_total_s, reports),

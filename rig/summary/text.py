@@ -64,14 +64,32 @@ def _vve(vve: dict | None) -> list[str]:
     return lines
 
 
+def _first_detected(first: dict | None, occlusion: bool | None) -> str:
+    """When the VRU first entered the object list (how far away), said where the sensor occludes."""
+    if not occlusion:
+        return ""
+    if first is None:
+        return "; NEVER in the object list (occluded or out of view)"
+    text = f"; first in the object list at t={first['t_s']:.2f} s, {first['distance_m']:.1f} m away"
+    if first.get("spells", 1) > 1:
+        text += (f", hidden and seen again {first['spells'] - 1} times, last from t={first['since_t_s']:.2f} s, "
+                 f"{first['since_distance_m']:.1f} m away")
+    return text
+
+
 def _vrus_and_crosswalks(s: dict) -> list[str]:
     vrus = sorted((s.get("vru") or {}).items(),
                   key=lambda kv: math.inf if kv[1].get("min_distance_m") is None else kv[1]["min_distance_m"])
     lines = [f"   VRU {vid} ({m.get('kind', '?')}): min distance {_num(m.get('min_distance_m'), 'm')}, "
              f"min TTC {_num(m.get('min_ttc_s'), 's')}, time-to-zone gap {_num(m.get('min_time_to_zone_gap_s'), 's')}"
+             + _first_detected(m.get("first_detected"), s.get("occlusion"))
              for vid, m in vrus[:MAX_VRU_LINES]]
     if len(vrus) > MAX_VRU_LINES:
         lines.append(f"   ... and {len(vrus) - MAX_VRU_LINES} more VRUs, further away (all in summary.json)")
+    if s.get("sensor_model"):
+        m = s["sensor_model"]
+        lines.append("   sensor model: " + ", ".join(f"{k} {v:g}" for k, v in m.items() if k != "false_positives")
+                     + f"; {m['false_positives']} false positives")
     for c in s.get("crosswalks") or []:
         lines.append(f"   crosswalk {c['index']}: occupied for {c['occupied_s']:.1f} s; ego "
                      + ("stopped short of it while occupied" if c["stopped_before"] else "never stopped short of it")

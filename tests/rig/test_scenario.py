@@ -58,3 +58,40 @@ def test_missing_table_and_broken_toml(tmp_path):
 def test_unknown_scenario_name_lists_the_known_ones():
     with pytest.raises(ScenarioError, match="fars145"):
         load_scenario("no_such_scenario")
+
+
+# --- occluders and the sensor's occlusion (issue 17) ---------------------------------------------------
+def test_occluders_load_as_boxes_or_polygons_and_occlusion_is_off_unless_asked():
+    s = load_scenario("fars310_parked_cars")
+    assert s.sensor.occlusion and s.sensor.min_visible_fraction == 0.25
+    assert len(s.map.occluders) == 6 and s.map.occluders[0].name == "parked car 1"
+    xs = sorted(round(x, 6) for x, _ in s.map.occluders[0].polygon_m)
+    assert xs == [3.7, 3.7, 5.5, 5.5]     # 1.8 m wide, centred 4.6 m: along the kerb
+    b = load_scenario("fars220_corner_buildings").map.occluders
+    assert [o.name for o in b] == ["building south-east", "building north-east"] and len(b[0].polygon_m) == 4
+    assert not load_scenario("fars310").sensor.occlusion and not load_scenario("fars310").map.occluders
+
+
+@pytest.mark.parametrize("occluder, key, words", [
+    ('{ name = "van" }', "map.occluders[0]", "either box"),
+    ('{ name = "van", box = { x_m = 1.0, y_m = 2.0, length_m = 4.0 } }', "map.occluders[0].box.width_m", "missing"),
+    ('{ name = "van", box = { x_m = 1.0, y_m = 2.0, length_m = -4.0, width_m = 2.0 } }',
+     "map.occluders[0].box.length_m", "must be > 0"),
+    ('{ name = "wall", polygon = [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]] }', "map.occluders[0].polygon", "no area"),
+    ('{ name = "wall", polygon = [[0.0, 0.0], [1.0, 1.0]] }', "map.occluders[0].polygon", "at least 3 corners"),
+    ('{ name = "wall", polygon = [[0.0, 0.0], [1.0, 1.0], [1.0, "x"]] }', "map.occluders[0].polygon[2]",
+     "point [x_m, y_m]"),
+    ('{ name = "wall", polygon = [[0, 0], [1, 0], [1, 1]], colour = "red" }', "map.occluders[0].colour",
+     "unknown key"),
+])
+def test_bad_occluders_are_named(tmp_path, occluder, key, words):
+    text = FARS145.replace("[map]\n", f"[map]\noccluders = [{occluder}]\n", 1)
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(_write(tmp_path, text))
+    assert key in str(e.value) and words in str(e.value), str(e.value)
+
+
+def test_min_visible_fraction_must_be_a_share(tmp_path):
+    text = FARS145.replace("rate_hz = 20.0", "rate_hz = 20.0\nocclusion = true\nmin_visible_fraction = 1.5", 1)
+    with pytest.raises(ScenarioError, match=r"sensor.min_visible_fraction: must be in \(0, 1\]"):
+        load_scenario(_write(tmp_path, text))

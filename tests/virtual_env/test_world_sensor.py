@@ -189,3 +189,36 @@ def test_detection_probability():
 def test_rejects_bad_parameters(kwargs):
     with pytest.raises(ValueError):
         VirtualSensor(**kwargs)
+
+
+# --- occlusion (virtual_env.occlusion through the sensor) ----------------------------------------------
+def test_a_parked_car_hides_a_pedestrian_behind_it_until_it_steps_out():
+    from virtual_env.occlusion import Occluder
+    ego = Footprint(0.0, 0.0, 0.0, 4.8, 1.9)           # sensor at (2.4, 0), looking along +x
+    car = Occluder.box("parked car", 15.0, -3.0, 0.0, 4.5, 1.8)
+    sensor = VirtualSensor(range_m=60.0, fov_deg=120.0, occluders=[car])
+    hidden = Footprint(22.0, -4.6, 0.0, 0.5, 0.5)      # behind the car, seen from the sensor
+    out = Footprint(22.0, -1.0, 0.0, 0.5, 0.5)         # stepped out past the car's line
+    assert sensor.visible_mask(ego, [hidden, out]).tolist() == [True, True]   # range and field of view
+    assert sensor.unoccluded_mask(ego, [hidden, out]).tolist() == [False, True]
+    ids = [o.object_id for o in sensor.detect(ego, [(1, "pedestrian", hidden, 0.0, 0.0), (2, "pedestrian", out, 0.0, 0.0)])]
+    assert ids == [2]
+    assert [o.object_id for o in VirtualSensor(range_m=60.0, fov_deg=120.0).detect(
+        ego, [(1, "pedestrian", hidden, 0.0, 0.0)])] == [1]                    # the ideal sensor sees it
+
+
+def test_actors_hide_each_other_only_when_asked():
+    ego = Footprint(0.0, 0.0, 0.0, 4.8, 1.9)
+    truck = Footprint(20.0, 0.0, 0.0, 10.0, 2.5)
+    walker = Footprint(35.0, 0.0, 0.0, 0.5, 0.5)       # straight behind the truck
+    actors = [(1, "vehicle", truck, 0.0, 0.0), (2, "pedestrian", walker, 0.0, 0.0)]
+    assert [o.object_id for o in VirtualSensor(actors_occlude=True).detect(ego, actors)] == [1]
+    assert [o.object_id for o in VirtualSensor(actors_occlude=False).detect(ego, actors)] == [1, 2]
+    half = VirtualSensor(actors_occlude=True, min_visible_fraction=0.5)
+    # the truck's silhouette ends at the bearing of its near corner (15, 1.25) from the sensor (2.4, 0):
+    # a walker centred on that bearing, 32.6 m out, is half hidden
+    edge = Footprint(35.0, 32.6 * 1.25 / 12.6, 0.0, 0.5, 0.5)
+    frac = half.visible_fractions(ego, [truck, edge])
+    assert frac[0] == 1.0 and 0.3 < frac[1] < 0.7
+    assert [o.object_id for o in half.detect(ego, [(1, "vehicle", truck, 0.0, 0.0), (3, "pedestrian", edge, 0.0, 0.0)])] \
+        == ([1, 3] if frac[1] >= 0.5 else [1])

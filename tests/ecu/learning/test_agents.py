@@ -384,3 +384,18 @@ def test_training_environment_settings_are_parsed_and_checked_by_the_environment
         parse_env_kwargs(["time_limit_s"])
     with pytest.raises(ValueError, match="unknown parameter"):
         make_env("lane3", bogus=1.0)
+
+
+def test_rig_eval_env_makes_the_task_as_the_agent_was_trained(tmp_path, capsys):
+    """``rig eval --env KEY=VALUE``: the crosswalk_profile agent was trained with the report's braking
+    profile under it (``--env stop_profile=constant_decel``); it is evaluated the same way."""
+    from pathlib import Path
+    weights = Path(__file__).resolve().parents[3] / "ecu" / "policies" / "crosswalk_profile" / "policy.npz"
+    out = tmp_path / "eval_cbf.json"
+    assert main(["eval", "crosswalk", "--weights", str(weights), "--episodes", "3", "--quiet", "--out", str(out),
+                 "--env", "stop_profile=constant_decel"]) == 0
+    res = json.loads(out.read_text())
+    assert res["env_kwargs"] == {"stop_profile": "constant_decel"}   # over the task's defaults (its layer on)
+    assert main(["eval", "crosswalk", "--weights", str(weights), "--episodes", "1", "--quiet",
+                 "--out", str(tmp_path / "bad.json"), "--env", "stop_profile=smooth"]) == 2
+    assert "stop_profile" in capsys.readouterr().err
