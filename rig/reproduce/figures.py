@@ -61,6 +61,7 @@ SOURCE_LIST: list[Source] = [
               "the shipped grid_report agent with the rig's unicycle CLF-CBF-QP as its low level, 20 held-out "
               "episodes of the report's grid (vve-rig/UnicycleGridReport-v0, low_level=clf_cbf), in process"),
     Artefact("card_lane3", "lane3"),
+    Artefact("card_lane3_report", "lane3_report"),
     Training("train_grid", "grid", ("--seed", "1", "--preset", "dqn", "--steps", "300000",
                                     "--set", "eps_decay_steps=100000")),
     Training("train_grid_report", "grid_report", ("--seed", "1", "--preset", "dqn", "--steps", "300000",
@@ -448,8 +449,13 @@ def check_4_13(ctx: Context) -> Outcome:
                    Check(ok, value, why, {"max_cross_track_m": worst, "min_h": min_h, "collisions": coll}))
 
 
-def check_4_22_level(ctx: Context) -> Outcome:
-    st, source, _ = _last_episodes(ctx, "train_lane3", "card_lane3")
+def check_4_22_level(card_key: str = "card_lane3_report", train_key: str = "train_lane3"):
+    """``train_key`` "" : always the shipped card (a row about that artefact, --retrain or not)."""
+    return lambda ctx: _lane3_level(ctx, card_key, train_key)
+
+
+def _lane3_level(ctx: Context, card_key: str, train_key: str) -> Outcome:
+    st, source, _ = _last_episodes(ctx, train_key, card_key)
     ok = st["mean_reward"] > 0.0 and st["success_rate"] >= 0.9
     chk = Check(ok, f"{st['steps']} steps, {st['episodes']} episodes; last 100 episodes: mean reward "
                     f"{st['mean_reward']:.1f}, {st['mean_steps']:.0f} steps, success {100 * st['success_rate']:.0f} %, "
@@ -459,14 +465,18 @@ def check_4_22_level(ctx: Context) -> Outcome:
 
 
 def check_4_22_episodes(ctx: Context) -> Outcome:
-    st, source, eps = _last_episodes(ctx, "train_lane3", "card_lane3")
+    st, source, eps = _last_episodes(ctx, "train_lane3", "card_lane3_report")
     if eps is not None:
         r = np.array([float(e["reward"]) for e in eps])
         mean100 = np.convolve(r, np.ones(100) / 100, mode="valid")
         above = np.nonzero(mean100 > 0)[0]
         rise = int(above[0]) + 100 if len(above) else None
-        value = f"the 100-episode mean reward first exceeds 0 at episode {rise}" if rise else \
-            "the 100-episode mean reward never exceeds 0"
+        level = np.nonzero(mean100 >= 0.9 * mean100[-1])[0] if len(mean100) else np.array([], int)
+        at90 = int(level[0]) + 100 if len(level) else None
+        value = (f"the 100-episode mean reward first exceeds 0 at episode {rise}" if rise else
+                 "the 100-episode mean reward never exceeds 0") + \
+            (f"; it reaches 90 % of its final level ({mean100[-1]:.1f}) at episode {at90} of {len(eps)}"
+             if at90 else "")
     else:
         rise = st["episodes"] if st["mean_reward"] > 0 else None
         value = (f"trained {st['episodes']} episodes in all; its last-100 mean reward ({st['mean_reward']:.1f}) is "
@@ -1111,20 +1121,27 @@ ROWS: list[Row] = [
         "the last 1 s",
         ("fars230_merge_report_ctrl",), check_avoid_and_rejoin("fars230_merge_report_ctrl"),
         _report_png("fars230_merge_report_ctrl", "trajectories.png")),
-    Row("4.22", "DDQN three-lane agent (lane3): the level reached at the end of training",
+    Row("4.22", "DDQN three-lane agent trained with the report's schedule (lane3_report: epsilon over 200,000 of "
+                "600,000 steps, about the report's 3,500 episodes): the level reached at the end of training",
         "after about 3500 episodes \"both rewards and steps per episode are maintained at a relatively high level\" "
         "(sec. 4.3.2)",
         "last 100 training episodes: mean reward > 0 and success >= 90 %",
-        ("card_lane3",), check_4_22_level, _curves_picture("train_lane3", "card_lane3", ("reward", "episode_steps"),
-                                                           "fig. 4.22 (rig): DDQN training"),
+        ("card_lane3_report",), check_4_22_level(), _curves_picture("train_lane3", "card_lane3_report",
+                                                                    ("reward", "episode_steps"),
+                                                                    "fig. 4.22 (rig): DDQN training"),
         fast=True, retrain_needs=("train_lane3",)),
-    Row("4.22", "DDQN three-lane agent: when the reward rises",
+    Row("4.22", "the same agent: when the reward rises",
         "\"after approximately 2500 episodes, a significant improvement is observed: the total reward begins to rise "
         "rapidly\" (sec. 4.3.2; epsilon 1 -> 0.05 over 200,000 steps, table 4.4)",
         "the 100-episode mean reward first exceeds 0 between episode 1500 and 3500",
-        ("card_lane3",), check_4_22_episodes, tag="episodes", fast=True, retrain_needs=("train_lane3",),
-        context="The shipped agent decayed epsilon over 100k of 200k steps (the report: over 200k) in its own "
-                "environment (vve-rig/LaneChange3-v0)."),
+        ("card_lane3_report",), check_4_22_episodes, tag="episodes", fast=True, retrain_needs=("train_lane3",),
+        context="In the rig's task the CBF-QP layer is under the agent in training too, so even random decisions "
+                "collide rarely and collect the progress reward: the reward is positive from the first episodes, "
+                "where the report's starts negative."),
+    Row("4.22", "the shipped lane3 agent (epsilon over 100,000 of 200,000 steps): the level at the end of training",
+        "as above (sec. 4.3.2)",
+        "as above",
+        ("card_lane3",), check_4_22_level("card_lane3", train_key=""), tag="100k-schedule", fast=True),
     Row("4.23", "two-lane highway with the shipped lane2 DDQN agent over the ECU's low level (highway2); lockstep",
         "the ego changes lanes before an obstacle, \"after passing the obstacle ... returns to the upper lane\"; "
         "collision-free to the destination (sec. 4.3.2)",
