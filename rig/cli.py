@@ -233,6 +233,21 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_osi(args: argparse.Namespace) -> int:
+    from rig.osi_export import export_osi
+    out = args.out if args.out is not None else args.run / "osi_groundtruth.mcap"
+    try:
+        res = export_osi(args.run, out)
+    except RigError as exc:
+        print(f"rig osi: {exc}", file=sys.stderr)
+        return 2
+    print(f"{res['path']}: {res['ground_truth_messages']} osi3.GroundTruth (OSI {res['osi_version']})"
+          + ("" if res["recording_complete"] else "; the recording ends early: up to its last whole chunk")
+          + (f"; {res['ticks_without_plant_state']} ticks without a plant state left out"
+             if res["ticks_without_plant_state"] else ""))
+    return 0
+
+
 def _add_learning_parsers(sub) -> None:
     # Not imported from ecu.learning.train (TASKS): that would load the environments for every rig command.
     aliases = "grid, grid_report, lane2, lane3, crosswalk, cartpole"
@@ -428,6 +443,11 @@ def _add_run_set_parsers(sub) -> None:
                    help="folder for the report, new, empty or an earlier report, which is replaced "
                         "(default: RUN_DIR/report)")
     r.set_defaults(func=_cmd_report)
+    o = sub.add_parser("osi", help="a run's ground truth as ASAM OSI GroundTruth messages in an OSI MCAP trace")
+    o.add_argument("run", type=Path, metavar="RUN_DIR", help="the run's folder (the one that holds run.mcap)")
+    o.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
+                   help="the trace to write (default: RUN_DIR/osi_groundtruth.mcap; replaced if it exists)")
+    o.set_defaults(func=_cmd_osi)
 
 
 def _cmd_vcan_run(args: argparse.Namespace) -> int:
