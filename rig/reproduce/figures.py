@@ -966,6 +966,21 @@ def draw_grid_report(which: str):
     return draw
 
 
+def _crosswalk_pair(figure: str, what: str, report: str, criterion: str, check, png: str | None, tag: str = "",
+                    realtime: bool = False) -> list["Row"]:
+    """A crosswalk figure's two rows: the report's variant (crosswalk_agent_profile, its desired braking
+    profile) and the rig's step stop (crosswalk_agent, tagged ``step-stop``). ``what`` may hold
+    ``{variant}``, filled with the run's own words."""
+    rows = []
+    for key, variant, row_tag in (("crosswalk_agent_profile", " and the report's desired braking profile "
+                                                              "(crosswalk_agent_profile", tag),
+                                  ("crosswalk_agent", " (crosswalk_agent", "step-stop" + (f"-{tag}" if tag else ""))):
+        key += "_realtime" if realtime else ""
+        rows.append(Row(figure, what.format(variant=variant), report, criterion, (key,), check(key),
+                        _report_png(key, png) if png else None, tag=row_tag))
+    return rows
+
+
 def _sweep_png(name: str):
     return lambda ctx, row: ctx.result("latency_sweep").out / name
 
@@ -1175,79 +1190,45 @@ ROWS: list[Row] = [
         "per step\", 0.3 % of the 200 ms cycle; low level 100 Hz, high level 5 Hz (sec. 4.3.2)",
         "mean time per decision <= 0.60 ms (<= 0.3 % of the 200 ms cycle); decisions every 200 ms",
         ("policy_timing",), check_timing_ddqn, tag="ddqn", fast=True),
-    Row("5.12", "crosswalk with the shipped DDQN brake agent and the report's desired braking profile (crosswalk_agent_profile, 15 m/s); lockstep (simulated time: the "
+    *_crosswalk_pair(
+        "5.12", "crosswalk with the shipped DDQN brake agent{variant}, 15 m/s); lockstep (simulated time: the "
                 "rig's stand-in for MIL)",
         "MIL: the vehicle \"decelerates to follow the desired braking profile which is decreasing its speed smoothly "
         "from 15 m/s to 0 m/s\" and stops before the crosswalk (sec. 5.3.1)",
         "a standstill (<= 0.1 m/s) short of the occupied crosswalk, never on it, and the speed never rising again by "
         "more than 0.3 m/s on the way down",
-        ("crosswalk_agent_profile",), check_crosswalk_stop("crosswalk_agent_profile"), _report_png("crosswalk_agent_profile", "speed.png")),
-    Row("5.12", "crosswalk with the shipped DDQN brake agent (crosswalk_agent, 15 m/s); lockstep (simulated time: the "
-                "rig's stand-in for MIL)",
-        "MIL: the vehicle \"decelerates to follow the desired braking profile which is decreasing its speed smoothly "
-        "from 15 m/s to 0 m/s\" and stops before the crosswalk (sec. 5.3.1)",
-        "a standstill (<= 0.1 m/s) short of the occupied crosswalk, never on it, and the speed never rising again by "
-        "more than 0.3 m/s on the way down",
-        ("crosswalk_agent",), check_crosswalk_stop("crosswalk_agent"), _report_png("crosswalk_agent", "speed.png"),
-        tag="step-stop"),
-    Row("5.12", "the same run: the speed profile's shape",
+        check_crosswalk_stop, "speed.png"),
+    *_crosswalk_pair(
+        "5.12", "the same run: the speed profile's shape",
         "\"initially, the vehicle maintains the set speed of 15 m/s\"; \"at lower speeds, the vehicle exhibits some "
         "abrupt braking behavior\" (sec. 5.3.1)",
         "15 m/s held (within 0.5 m/s) for >= 1 s; the largest deceleration below 7.5 m/s exceeds the largest above it",
-        ("crosswalk_agent_profile",), check_crosswalk_profile("crosswalk_agent_profile", hold=True), tag="profile"),
-    Row("5.12", "the same run: the speed profile's shape",
-        "\"initially, the vehicle maintains the set speed of 15 m/s\"; \"at lower speeds, the vehicle exhibits some "
-        "abrupt braking behavior\" (sec. 5.3.1)",
-        "15 m/s held (within 0.5 m/s) for >= 1 s; the largest deceleration below 7.5 m/s exceeds the largest above it",
-        ("crosswalk_agent",), check_crosswalk_profile("crosswalk_agent", hold=True), tag="step-stop-profile"),
-    Row("5.13", "times to zone of the ego and each pedestrian in the same run",
+        lambda key: check_crosswalk_profile(key, hold=True), None, tag="profile"),
+    *_crosswalk_pair(
+        "5.13", "times to zone of the ego and each pedestrian in the same run",
         "MIL: \"the TTZ correspondence between the vehicle and the two pedestrians consistently remains above 4 "
         "seconds and often exceeds 6 seconds\" (no red/orange points; sec. 5.3.1)",
         "no sample with both TTZ < 4 s; both < 6 s in at most half the samples (per pedestrian; a road user that "
         "does not reach the zone counts as never)",
-        ("crosswalk_agent_profile",), check_ttz("crosswalk_agent_profile", gap=False),
-        _report_png("crosswalk_agent_profile", "time_to_zone.png")),
-    Row("5.13", "times to zone of the ego and each pedestrian in the same run",
-        "MIL: \"the TTZ correspondence between the vehicle and the two pedestrians consistently remains above 4 "
-        "seconds and often exceeds 6 seconds\" (no red/orange points; sec. 5.3.1)",
-        "no sample with both TTZ < 4 s; both < 6 s in at most half the samples (per pedestrian; a road user that "
-        "does not reach the zone counts as never)",
-        ("crosswalk_agent",), check_ttz("crosswalk_agent", gap=False),
-        _report_png("crosswalk_agent", "time_to_zone.png"), tag="step-stop"),
-    Row("5.14", "the same crosswalk in real time (wall-clock 100 Hz: the rig's stand-in for HIL)",
+        lambda key: check_ttz(key, gap=False), "time_to_zone.png"),
+    *_crosswalk_pair(
+        "5.14", "the same crosswalk in real time (wall-clock 100 Hz: the rig's stand-in for HIL)",
         "HIL: \"the trained model successfully tracks the desired speed profile and comes to a complete stop before "
         "the crosswalk under real-time HIL simulation conditions\" (sec. 5.3.2)",
         "a standstill short of the occupied crosswalk, never on it, the speed never rising again by more than 0.3 m/s",
-        ("crosswalk_agent_profile_realtime",), check_crosswalk_stop("crosswalk_agent_profile_realtime"),
-        _report_png("crosswalk_agent_profile_realtime", "speed.png")),
-    Row("5.14", "the same crosswalk in real time (wall-clock 100 Hz: the rig's stand-in for HIL)",
-        "HIL: \"the trained model successfully tracks the desired speed profile and comes to a complete stop before "
-        "the crosswalk under real-time HIL simulation conditions\" (sec. 5.3.2)",
-        "a standstill short of the occupied crosswalk, never on it, the speed never rising again by more than 0.3 m/s",
-        ("crosswalk_agent_realtime",), check_crosswalk_stop("crosswalk_agent_realtime"),
-        _report_png("crosswalk_agent_realtime", "speed.png"), tag="step-stop"),
-    Row("5.14", "the same real-time run: braking at low speed",
+        check_crosswalk_stop, "speed.png", realtime=True),
+    *_crosswalk_pair(
+        "5.14", "the same real-time run: braking at low speed",
         "\"the agent exhibits a sudden increase in braking intensity at lower speeds\" (sec. 5.3.2)",
         "the largest deceleration below 7.5 m/s exceeds the largest above it",
-        ("crosswalk_agent_profile_realtime",), check_crosswalk_profile("crosswalk_agent_profile_realtime", hold=False), tag="profile"),
-    Row("5.14", "the same real-time run: braking at low speed",
-        "\"the agent exhibits a sudden increase in braking intensity at lower speeds\" (sec. 5.3.2)",
-        "the largest deceleration below 7.5 m/s exceeds the largest above it",
-        ("crosswalk_agent_realtime",), check_crosswalk_profile("crosswalk_agent_realtime", hold=False), tag="step-stop-profile"),
-    Row("5.15", "times to zone in the real-time run",
+        lambda key: check_crosswalk_profile(key, hold=False), None, tag="profile", realtime=True),
+    *_crosswalk_pair(
+        "5.15", "times to zone in the real-time run",
         "HIL: \"the TTZ difference between the pedestrian and the vehicle is also larger than 4 seconds most of time\" "
         "(sec. 5.3.2)",
         "|TTZ_ego - TTZ_pedestrian| > 4 s in more than half the samples, per pedestrian (one that does not reach "
         "the zone: a gap larger than any bound)",
-        ("crosswalk_agent_profile_realtime",), check_ttz("crosswalk_agent_profile_realtime", gap=True),
-        _report_png("crosswalk_agent_profile_realtime", "time_to_zone.png")),
-    Row("5.15", "times to zone in the real-time run",
-        "HIL: \"the TTZ difference between the pedestrian and the vehicle is also larger than 4 seconds most of time\" "
-        "(sec. 5.3.2)",
-        "|TTZ_ego - TTZ_pedestrian| > 4 s in more than half the samples, per pedestrian (one that does not reach "
-        "the zone: a gap larger than any bound)",
-        ("crosswalk_agent_realtime",), check_ttz("crosswalk_agent_realtime", gap=True),
-        _report_png("crosswalk_agent_realtime", "time_to_zone.png"), tag="step-stop"),
+        lambda key: check_ttz(key, gap=True), "time_to_zone.png", realtime=True),
     Row("5.16", "VVE closed loop (the plant plays the car through the RTK receiver model): the report's test, a "
                 "bicyclist standing in the ego's lane and a planned single lane change past it that pure pursuit "
                 "follows (vve_bicyclist_lane_change, 5 m/s); real (ENU) and virtual paths",
