@@ -583,7 +583,10 @@ class Supervisor:
             self._health_q = self.cp.subscribe_queue("health", "*")
             self._reports_q = self.cp.subscribe_queue("report", "*")
             for spec in self.processes:
-                self._spawn(spec.name, spec.module, ["--config", str(self.run_dir / "config.json")])
+                # absolute: a process may change its working directory while it runs (fmpy enters the
+                # FMU's binaries folder to load it), and the bus server resolves a relative --config
+                # against the working directory it finds, which once named the run's own plant a stranger
+                self._spawn(spec.name, spec.module, ["--config", str((self.run_dir / "config.json").resolve())])
             self._say(f"{self.scenario.name}: {self.scenario.title}\n"
                       f"run folder {self.run_dir}; {cfg.time_mode}; "
                       f"{safety_words(cfg.safety, self.scenario.ecu.safety)}")

@@ -60,3 +60,22 @@ def test_a_stranger_replaying_and_forging_steering_commands_is_named_and_fails_t
             assert all(v >= 0 for v in c.values() if isinstance(v, int)), (kind, msg, c)
     assert "STRANGER" in stdout and me[0]["name"] in stdout
     print(f"\n[can stranger] {me[0]['name']}: {me[0]['frames_from']}; reason: {s['reason'][:300]}")
+
+
+def test_a_run_with_a_relative_out_folder_knows_all_its_own_processes(tmp_path, rig):
+    """The catalogue in CI once named the run's own plant a stranger: the run's folder was relative
+    (``--out ci-artifacts/...``), the processes got a relative --config, and the bus server resolved
+    it against the plant's working directory at that moment, which was the FMU's binaries folder
+    (fmpy changes into it while it loads the model). The supervisor now passes an absolute --config."""
+    import subprocess
+    p = subprocess.run([*rig.command(), "up", "--out", "rel/run", "--scenario", "fars145", "--quiet"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    run = tmp_path / "rel" / "run"
+    members = json.loads((run / "canbus.json").read_text())
+    config = os.path.realpath(run / "config.json")
+    assert {c["name"] for c in members["clients"]} == {"ecu", "plant"} and not members["strangers"]
+    assert all(c["own"] and c["config"] == config for c in members["clients"])
+    assert json.loads((run / "summary.json").read_text())["verdict"] == "pass"
+    for c in members["clients"]:   # each was started with the absolute path
+        assert f"--config {config}" in c["cmdline"], c["cmdline"]
