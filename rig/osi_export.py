@@ -56,10 +56,29 @@ def _set_moving(mo, object_id: int, kind: str, x: float, y: float, yaw: float, v
                                           else MovingObject.VehicleClassification.TYPE_MEDIUM_CAR)
 
 
+def _stationary_objects(occluders) -> list:
+    """The map's occluders as OSI stationary objects (module docstring)."""
+    from osi3.osi_object_pb2 import StationaryObject
+    out = []
+    for i, o in enumerate(occluders):
+        so = StationaryObject()
+        so.id.value = OCCLUDER_ID_BASE + i
+        so.classification.type = (StationaryObject.Classification.TYPE_BUILDING if "building" in o.name.lower()
+                                  else StationaryObject.Classification.TYPE_OTHER)
+        xs, ys = [q[0] for q in o.polygon_m], [q[1] for q in o.polygon_m]
+        cx, cy = sum(xs) / len(xs), sum(ys) / len(ys)
+        so.base.position.x, so.base.position.y = cx, cy
+        so.base.dimension.length, so.base.dimension.width = max(xs) - min(xs), max(ys) - min(ys)
+        for qx, qy in o.polygon_m:   # relative to the position, in the global orientation (yaw 0)
+            v = so.base.base_polygon.add()
+            v.x, v.y = qx - cx, qy - cy
+        out.append(so)
+    return out
+
+
 def export_osi(run_dir: Path, out: Path) -> dict:
     """Write ``out`` (an OSI MCAP trace) from ``run_dir``; returns what was written."""
     from osi3.osi_groundtruth_pb2 import GroundTruth
-    from osi3.osi_object_pb2 import StationaryObject
     from osi_utilities.tracefile.writers.multi import MultiTraceWriter, prepare_required_file_metadata
 
     from recorder.recovery import recover_messages
@@ -91,6 +110,7 @@ def export_osi(run_dir: Path, out: Path) -> dict:
     w = MultiTraceWriter()
     if not w.open(out, meta):
         raise RigError(f"{out}: the OSI trace writer could not open it")
+    stationary = _stationary_objects(scenario.map.occluders)   # the same in every tick's ground truth
     written = skipped = 0
     try:
         w.add_channel(CHANNEL, GroundTruth, {
@@ -117,18 +137,7 @@ def export_osi(run_dir: Path, out: Path) -> dict:
                 _set_moving(gt.moving_object.add(), int(a["actor_id"]), a["kind"], a["x_m"], a["y_m"], a["yaw_rad"],
                             a["speed_mps"] * math.cos(a["yaw_rad"]), a["speed_mps"] * math.sin(a["yaw_rad"]),
                             a["length_m"], a["width_m"])
-            for i, o in enumerate(scenario.map.occluders):
-                so = gt.stationary_object.add()
-                so.id.value = OCCLUDER_ID_BASE + i
-                so.classification.type = (StationaryObject.Classification.TYPE_BUILDING if "building" in o.name.lower()
-                                          else StationaryObject.Classification.TYPE_OTHER)
-                xs, ys = [q[0] for q in o.polygon_m], [q[1] for q in o.polygon_m]
-                cx, cy = sum(xs) / len(xs), sum(ys) / len(ys)
-                so.base.position.x, so.base.position.y = cx, cy
-                so.base.dimension.length, so.base.dimension.width = max(xs) - min(xs), max(ys) - min(ys)
-                for qx, qy in o.polygon_m:   # relative to the position, in the global orientation (yaw 0)
-                    v = so.base.base_polygon.add()
-                    v.x, v.y = qx - cx, qy - cy
+            gt.stationary_object.extend(stationary)
             if not w.write_message(gt, CHANNEL):
                 raise RigError(f"{out}: the OSI trace writer refused a GroundTruth at t = {t_ns / 1e9:.2f} s")
             written += 1

@@ -110,6 +110,11 @@ class ActorSpec:
     path_times_s: tuple[float, ...] | None = None
 
 
+# SensorSpec's detection-model fields (the scenario loader's [sensor] keys, the summary's sensor_model)
+DETECTION_MODEL_FIELDS = ("detection_probability", "position_noise_std_m", "velocity_noise_std_mps",
+                          "misclassification_probability", "false_positives_per_s", "latency_s", "latency_jitter_s")
+
+
 @dataclass(frozen=True)
 class SensorSpec:
     range_m: float = 60.0
@@ -463,8 +468,7 @@ class _Loader:
         return OccluderSpec(name, pts)
 
     def sensor(self, s: dict) -> SensorSpec:
-        model = ("detection_probability", "position_noise_std_m", "velocity_noise_std_mps",
-                 "misclassification_probability", "false_positives_per_s", "latency_s", "latency_jitter_s")
+        model = DETECTION_MODEL_FIELDS
         self.check_keys(s, "sensor", {"range_m", "fov_deg", "rate_hz", "mount_x_m", "occlusion",
                                       "min_visible_fraction", *model})
         d = SensorSpec()

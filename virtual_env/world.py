@@ -15,6 +15,7 @@ was occupied, and when the ego was first on it while it was occupied (event
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,7 +84,7 @@ class World:
         # own generator, so switching it on does not change what the sensor draws
         self.latency_s, self.latency_jitter_s = s.latency_s, s.latency_jitter_s
         self._latency_rng = np.random.default_rng([seed, 1])
-        self._pending: list[tuple[float, list[ObjectRecord]]] = []
+        self._pending: deque[tuple[float, list[ObjectRecord]]] = deque()
         # actor id -> when and how far away it first entered the object list, how many spells in it
         # (seen, hidden, seen again) and when the last spell began
         self.first_detected: dict[int, dict] = {}
@@ -170,9 +171,8 @@ class World:
                 self._pending.append((release, measured))
             else:
                 out.detections = measured
-        if self._pending and self._pending[0][0] <= t_s + 1e-9:
-            while self._pending and self._pending[0][0] <= t_s + 1e-9:   # the newest frame that is due
-                out.detections = self._pending.pop(0)[1]
+        while self._pending and self._pending[0][0] <= t_s + 1e-9:   # the newest frame that is due
+            out.detections = self._pending.popleft()[1]
         if out.detections is not None:
             period_s = self.sensor_every * self.dt_s
             for d in out.detections:

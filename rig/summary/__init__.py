@@ -37,11 +37,9 @@ def _deployment(sup) -> dict:
 
 def _sensor_model(spec, world: dict) -> dict | None:
     """The detection model's settings where any is not ideal, and the false positives it made."""
-    from runtime.scenario import SensorSpec
+    from runtime.scenario import DETECTION_MODEL_FIELDS, SensorSpec
     ideal = SensorSpec()
-    keys = ("detection_probability", "position_noise_std_m", "velocity_noise_std_mps", "misclassification_probability",
-            "false_positives_per_s", "latency_s", "latency_jitter_s")
-    set_ = {k: getattr(spec, k) for k in keys if getattr(spec, k) != getattr(ideal, k)}
+    set_ = {k: getattr(spec, k) for k in DETECTION_MODEL_FIELDS if getattr(spec, k) != getattr(ideal, k)}
     return {**set_, "false_positives": world.get("false_positives", 0)} if set_ else None
 
 
