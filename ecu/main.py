@@ -1,7 +1,8 @@
 """The ECU process (the lab's dSPACE MicroAutobox): 100 Hz control on the vehicle CAN and the Ethernet.
 
 Each frame: build the ego state from the plant's CAN frames, send it to the world (UDP), take the
-world's latest object list, and run the controller slots: every 20th frame (5 Hz) the decision
+world's latest object list (sensor kind "lidar": the ECU's own, made by its perception from the
+world's LiDAR scans, ``ecu.lidar_objects``), and run the controller slots: every 20th frame (5 Hz) the decision
 slot picks the lane offset and target speed (or a stop: a target of 0, or the decision's desired
 braking profile, ``Decision.speed_reference``, evaluated every frame); then lateral (route
 following) and longitudinal (speed) give the nominal command, the safety slot filters it against the objects,
@@ -22,6 +23,7 @@ from ecu.actuation import accel_to_torques
 from ecu.controllers import make_controller
 from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, EgoState, MotionCommand, Route, TrackedObject, offset_route
+from ecu.lidar_objects import LidarObjectSource
 from virtual_env.gnss_pose import GnssPoseTracker
 from runtime.process_loop import RigProcess, process_main
 from runtime.watchdog import InputWatchdog
@@ -52,9 +54,12 @@ class EcuProcess(RigProcess):
         sc = self.scenario
         imps = build_impairments(cfg.options.get("impairment", {}), self.name, cfg.seed)
         self.can = CanLinkEnd.open(cfg.can, "ECU", self.sent, self.record, imps, repeat=self.rate_scale)
+        # the object list: the world's (sensor kind "ideal"), or the ECU's own from the LiDAR's scans
+        self.lidar = LidarObjectSource(sc.sensor.lidar) if sc.sensor.kind == "lidar" else None
+        self.objects_message = udp_codec.PointCloud.NAME if self.lidar else udp_codec.ObjectList.NAME
         self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("ecu"), cfg.udp_address("world"),
                                           allow_non_loopback=cfg.allow_network),
-                              sends=[udp_codec.EgoState.NAME], receives=[udp_codec.ObjectList.NAME],
+                              sends=[udp_codec.EgoState.NAME], receives=[self.objects_message],
                               sent=self.sent, record=self.record, impairments=imps, repeat=self.rate_scale)
         self.udp.on_message = self._on_datagram
         self.readers = [self.can, self.udp]
@@ -87,6 +92,18 @@ class EcuProcess(RigProcess):
                          "first_safe_state_t_s": None, "first_safe_state_reasons": None}
 
     def _on_datagram(self, header: udp_codec.Header, msg) -> None:
+        if isinstance(msg, udp_codec.PointCloud) and self.lidar is not None:
+            objects = self.lidar.on_part(header, msg)
+            if objects is not None:
+                self.objects, self.objects_t_s = objects, header.sender_time_ns / 1e9
+                st = self.lidar.last_stats
+                self.record("/ecu/perception", header.sender_time_ns, {
+                    "scan_id": msg.scan_id, "perception_time_us": round(1e3 * st.get("total_ms", 0.0)),
+                    "points": st.get("points_in"), "clusters": st.get("clusters"),
+                    "objects": [{"object_id": o.object_id, "kind": o.kind, "x_m": o.x_m, "y_m": o.y_m,
+                                 "yaw_rad": o.yaw_rad, "vx_mps": o.vx_mps, "vy_mps": o.vy_mps,
+                                 "length_m": o.length_m, "width_m": o.width_m} for o in objects]})
+            return
         if not isinstance(msg, udp_codec.ObjectList):
             return
         parts = self._parts.setdefault(msg.list_id, {})
@@ -121,6 +138,8 @@ class EcuProcess(RigProcess):
             else ego.speed_mps * ego.yaw_rate_radps
         self.udp.send(udp_codec.EgoState(ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps, ego.yaw_rate_radps,
                                          ego.ax_mps2, lat_accel, ego.steer_angle_rad), t_ns)
+        if self.lidar is not None:
+            self.lidar.ego_sent(t_ns, ego)   # the pose the world will scan from
         objects = []
         if t_s - self.objects_t_s <= OBJECT_LIST_MAX_AGE_S:
             objects = [o.predicted(t_s) for o in self.objects]
@@ -147,7 +166,7 @@ class EcuProcess(RigProcess):
         else:  # VVE: the vehicle state is the GNSS stream, and the RTK fix must hold
             state_stale = self.vve.stale(t_s, t_ns)
         stale = {**state_stale,
-                 "object_list": self.udp.freshness.stale(udp_codec.ObjectList.NAME, OBJECTS_STALE_PERIODS)}
+                 "object_list": self.udp.freshness.stale(self.objects_message, OBJECTS_STALE_PERIODS)}
         change = self.watchdog.update(stale)
         if change == "entered":
             self.steer_held_rad = self.last_steer_rad
@@ -193,6 +212,8 @@ class EcuProcess(RigProcess):
         if self.crosswalk_guard is not None:  # frames in which an occupied crosswalk was an obstacle
             self.findings["crosswalk_guard_frames"] = self.crosswalk_guard.active_frames
         out = {"findings": self.findings, "watchdog": self.watchdog.summary()}
+        if self.lidar is not None:
+            out["perception"] = self.lidar.summary()
         if self.vve is not None:
             links["gnss"] = self.vve.link.stats()
             out["vve"] = self.vve.summary()

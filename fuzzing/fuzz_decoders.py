@@ -236,6 +236,9 @@ def build_udp():
     fit, bit 1 recomputes the CRC-32."""
     import struct
     import zlib
+
+    import numpy as np
+
     from transport import udp_codec
     from transport.e2e_check import E2EChecker, E2EState
 
@@ -260,6 +263,10 @@ def build_udp():
                 assert 0 <= msg.part < msg.parts
                 assert all(o.kind in udp_codec.OBJECT_CLASSES for o in msg.objects)
                 assert all(isinstance(o.x_m, float) and isinstance(o.object_id, int) for o in msg.objects)
+            if isinstance(msg, udp_codec.PointCloud):
+                assert 0 <= msg.part < msg.parts and len(msg.points) <= udp_codec.PointCloud.MAX_PER_DATAGRAM
+                xyz = udp_codec.PointCloud.xyz_m(msg.points)
+                assert xyz.shape == (len(msg.points), 3) and np.isfinite(xyz).all()
             msg.recorded_form()
             state, _ = checkers[kind].frame(header.sequence)
             events[kind] += 1
@@ -283,6 +290,9 @@ def seeds_udp() -> list[bytes]:
     seq = [u.encode(e, s, 10_000_000 * s) for s, e in enumerate(ego, start=1)]
     seq += [u.encode(u.ObjectList(7, tuple(objs[:n])), 5 + n, 50_000_000, valid=n != 2) for n in (0, 1, 5)]
     seq += [u.encode(p, 9 + i, 60_000_000) for i, p in enumerate(u.ObjectList.split(8, objs * 10))]
+    pts = u.PointCloud.points_of([[5.0 + 0.1 * i, -1.0 + 0.02 * i, -1.9 + 0.01 * i] for i in range(250)],
+                                 [i % 16 for i in range(250)])
+    seq += [u.encode(p, i, 70_000_000) for i, p in enumerate(u.PointCloud.split(3, 60_000_000, pts))]
     for d in seq:
         out.append(rec(d))
     out.append(b"".join(rec(d) for d in seq))

@@ -9,6 +9,8 @@ The recorder builds these from the records it receives (nothing in the world or 
 | ``/foxglove/tf`` | ``foxglove.FrameTransform`` | every ego pose | ``map`` -> ``ego`` from ``/udp/EgoState`` (the pose the world receives) |
 | ``/foxglove/tf_static`` | ``foxglove.FrameTransform`` | once, t = 0, VVE | ``map`` -> ``enu``: the run's frame transformation (ENU about the datum into the map) |
 | ``/foxglove/gnss_fix`` | ``foxglove.LocationFix`` | every placed fix, VVE | ``/world/gnss_fix``: latitude, longitude, height, heading and ENU velocity, coloured by fix quality |
+| ``/foxglove/lidar`` | ``foxglove.PointCloud`` | every recorded scan, sensor kind lidar | ``/world/lidar``: the scan's returns (float32 x, y, z in the sensor frame and the u8 channel ``ring``), the cloud's pose the sensor's in ``map`` |
+| ``/foxglove/perception`` | ``foxglove.SceneUpdate`` | every scan the ECU processed, sensor kind lidar | ``/ecu/perception``: the ECU's tracked objects as boxes (``track/<id>``, kind in the metadata), replacing the last |
 
 Every ``/foxglove/scene`` message holds the whole dynamic scene (after a seek Foxglove shows the
 last message of each topic, so nothing may depend on earlier messages); the map is one message.
@@ -20,15 +22,21 @@ simulated time). A record that cannot be converted raises; the recorder counts i
 """
 from __future__ import annotations
 
+import base64
 import json
 import math
 import re
 from collections import deque
 
+import numpy as np
+
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
@@ -37,9 +45,14 @@ SCENE = "/foxglove/scene"
 TF = "/foxglove/tf"
 TF_STATIC = "/foxglove/tf_static"
 GNSS_FIX = "/foxglove/gnss_fix"
-TOPICS = (MAP, SCENE, TF, TF_STATIC, GNSS_FIX)
+LIDAR = "/foxglove/lidar"
+PERCEPTION = "/foxglove/perception"
+TOPICS = (MAP, SCENE, TF, TF_STATIC, GNSS_FIX, LIDAR, PERCEPTION)
 SCHEMA_OF_TOPIC = {MAP: SceneUpdate, SCENE: SceneUpdate, TF: FrameTransform, TF_STATIC: FrameTransform,
-                   GNSS_FIX: LocationFix}
+                   GNSS_FIX: LocationFix, LIDAR: PointCloud, PERCEPTION: SceneUpdate}
+# /world/lidar's points as the wire carries them (i16 cm, u8 ring) and as Foxglove draws them
+WIRE_POINT = np.dtype([("x", "<i2"), ("y", "<i2"), ("z", "<i2"), ("ring", "u1")])
+CLOUD_POINT = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("ring", "u1")])
 
 MAP_FRAME, EGO_FRAME, ENU_FRAME = "map", "ego", "enu"
 VRU_KINDS = ("pedestrian", "bicyclist")
@@ -177,7 +190,13 @@ def _offset(p0, p1, d: float) -> tuple[tuple[float, float], tuple[float, float]]
 class FoxgloveScene:
     """Turns the rig's records into Foxglove messages: ``start()`` for the static ones at t = 0,
     ``convert(topic, t_ns, data)`` for each record, ``flush()`` after each batch. Each returns
-    ``[(topic, t_ns, protobuf bytes)]`` with ``t_ns`` the simulated time of the source record."""
+    ``[(topic, t_ns, protobuf bytes)]`` with ``t_ns`` the simulated time of the source record.
+
+    ``CARRIED_IN_FULL``: records whose Foxglove message holds all they say (a LiDAR scan: its
+    points, pose and time), which the recorder writes only as that message (a scan is some 60 KB
+    of JSON; twice per scan would double the recording)."""
+
+    CARRIED_IN_FULL = frozenset({"/world/lidar"})
 
     def __init__(self, scenario: dict | None, vve: dict | None = None, wall_t0_ns: int = 0) -> None:
         self.scenario = scenario or {}
@@ -186,7 +205,8 @@ class FoxgloveScene:
         ego = self.scenario.get("ego") or {}
         self.ego_size = (float(ego.get("length_m") or 4.8), float(ego.get("width_m") or 1.9))
         self._handlers = {"/udp/EgoState": self._ego_state, "/world/actors": self._actors,
-                          "/telemetry/world": self._world, "/world/gnss_fix": self._gnss_fix}
+                          "/telemetry/world": self._world, "/world/gnss_fix": self._gnss_fix,
+                          "/world/lidar": self._lidar, "/ecu/perception": self._perception}
         self._ego = deque(maxlen=64)        # (t_ns, x, y, yaw) of the latest ego poses
         self._tf = FrameTransform(parent_frame_id=MAP_FRAME, child_frame_id=EGO_FRAME)
         self._tf.rotation.w = 1.0
@@ -461,6 +481,45 @@ class FoxgloveScene:
         return p, q
 
     # --- VVE: the car's fixes on the map ---------------------------------------------------------------
+    # --- the LiDAR: its scans and what the ECU's perception made of them ----------------------------
+    def _lidar(self, t_ns: int, data: bytes) -> list[tuple[str, int, bytes]]:
+        d = json.loads(data)
+        raw = np.frombuffer(base64.b64decode(d["points_b64"], validate=True), dtype=WIRE_POINT)
+        if len(raw) != int(d["count"]):
+            raise ValueError(f"/world/lidar scan {d.get('scan_id')}: {len(raw)} points, the record says {d['count']}")
+        x, y, z, yaw = (float(v) for v in d["sensor_pose"])
+        _finite(x, y, z, yaw)
+        pts = np.empty(len(raw), dtype=CLOUD_POINT)
+        for k in ("x", "y", "z"):
+            pts[k] = raw[k].astype(np.float32) * np.float32(0.01)
+        pts["ring"] = raw["ring"]
+        m = PointCloud(frame_id=MAP_FRAME, point_stride=CLOUD_POINT.itemsize, data=pts.tobytes())
+        _set_stamp(m, self.wall_t0_ns + t_ns)
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = x, y, z
+        _set_yaw(m.pose.orientation, yaw)
+        for name in ("x", "y", "z", "ring"):
+            m.fields.add(name=name, offset=CLOUD_POINT.fields[name][1],
+                         type=PackedElementField.NumericType.FLOAT32 if name != "ring"
+                         else PackedElementField.NumericType.UINT8)
+        return [(LIDAR, t_ns, m.SerializeToString())]
+
+    def _perception(self, t_ns: int, data: bytes) -> list[tuple[str, int, bytes]]:
+        u = SceneUpdate()
+        u.deletions.add(type=SceneEntityDeletion.Type.ALL)
+        _set_stamp(u.deletions[0], self.wall_t0_ns + t_ns)
+        for o in json.loads(data)["objects"]:
+            x, y, yaw = float(o["x_m"]), float(o["y_m"]), float(o["yaw_rad"])
+            length, width = float(o["length_m"]), float(o["width_m"])
+            _finite(x, y, yaw, length, width)
+            e = u.entities.add(id=f"track/{int(o['object_id'])}", frame_id=MAP_FRAME)
+            _set_stamp(e, self.wall_t0_ns + t_ns)
+            e.metadata.add(key="kind", value=str(o["kind"]))
+            h = HEIGHT_M.get(o["kind"], 1.5)
+            rgba = COLOUR.get(o["kind"], COLOUR["other"])
+            _cube(e, x, y, 0.5 * h, yaw, (max(length, 0.05), max(width, 0.05), h), (*rgba[:3], 0.35))
+            _text(e, x, y, h + 0.4, f"{o['kind']} {int(o['object_id'])}", rgba)
+        return [(PERCEPTION, t_ns, u.SerializeToString())]
+
     def _gnss_fix(self, t_ns: int, data: bytes) -> list[tuple[str, int, bytes]]:
         d = json.loads(data)
         lat, lon, h = float(d["lat_deg"]), float(d["lon_deg"]), float(d.get("height_m") or 0.0)

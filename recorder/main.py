@@ -221,7 +221,10 @@ class McapRecorder:
     def _write_batch(self, records: list) -> None:
         fox = self._fox
         for topic, t_ns, data in records:
-            self._write(topic, t_ns, data)
+            # a record its Foxglove message carries in full (a LiDAR scan) is written once, as that
+            # message; one that cannot be converted is written as it came, so nothing is lost
+            if fox is None or topic not in fox.CARRIED_IN_FULL:
+                self._write(topic, t_ns, data)
             if topic.startswith("/can/"):
                 self._candump_frame(t_ns, data)
             if fox is not None:
@@ -229,6 +232,8 @@ class McapRecorder:
                     derived = fox.convert(topic, t_ns, data)
                 except Exception as exc:  # noqa: BLE001 - whatever a bad record makes the converter raise
                     self._unconvertible(topic, exc)
+                    if topic in fox.CARRIED_IN_FULL:
+                        self._write(topic, t_ns, data)
                     continue
                 for ftopic, ft_ns, fdata in derived:
                     self._write(ftopic, ft_ns, fdata)

@@ -29,6 +29,13 @@ class CatalogueOptions:
     progress: bool = True
     replace: bool = False               # ``out`` holds an earlier catalogue: remove it first
     executor: str | None = None         # None or "local": this machine's cores; "dask://HOST:PORT": a Dask cluster
+    sensor: str | None = None           # --sensor ideal|lidar for every run (None: each scenario's own)
+    occlusion: str | None = None        # --occlusion on|off for every run (None: each scenario's own)
+
+    def up_args(self) -> tuple[str, ...]:
+        """What every run's ``rig up`` is given beside its scenario."""
+        return ((("--sensor", self.sensor) if self.sensor else ())
+                + (("--occlusion", self.occlusion) if self.occlusion else ()))
 
 
 def catalogue_scenarios() -> list[str]:
@@ -47,10 +54,10 @@ def _summary_columns(s: dict) -> dict:
                 first_intervention_t_s=(s.get("ecu") or {}).get("first_intervention_t_s"), sim_time_s=s["sim_time_s"])
 
 
-def planned_runs(out: Path, names: list[str]) -> list[PlannedRun]:
+def planned_runs(out: Path, names: list[str], up_args: tuple[str, ...] = ()) -> list[PlannedRun]:
     """Each scenario without (``--no-safety``) and with the safety layer, in ``OUT/NAME_[no_]safety``."""
     return [PlannedRun(out / f"{n}_{'safety' if safety else 'no_safety'}",
-                       ("--scenario", n, "--quiet", *([] if safety else ["--no-safety"])),
+                       ("--scenario", n, "--quiet", *up_args, *([] if safety else ["--no-safety"])),
                        {"scenario": n, "safety": safety})
             for n in names for safety in (False, True)]
 
@@ -69,6 +76,10 @@ def check_options(opts: CatalogueOptions) -> list[str]:
         for n in names:
             check_scenario(n, "catalogue scenario")
     check_jobs(opts.jobs)
+    if opts.sensor not in (None, "ideal", "lidar"):
+        raise OptionError(f"--sensor: expected ideal or lidar, got {opts.sensor!r}")
+    if opts.occlusion not in (None, "on", "off"):
+        raise OptionError(f"--occlusion: expected on or off, got {opts.occlusion!r}")
     check_out(opts.out, "catalogue", opts.replace)
     return names
 
@@ -121,9 +132,10 @@ def catalogue(opts: CatalogueOptions) -> int:
         return 2
     make_output_dir(opts.out, "catalogue", opts.replace)
     jobs = default_jobs(opts.jobs)
-    plan = planned_runs(opts.out, names)
+    plan = planned_runs(opts.out, names, opts.up_args())
     where = executor.describe() if executor else f"{jobs} in parallel"
-    print(f"catalogue: {len(names)} scenarios x safety off/on = {len(plan)} runs, {where} -> {opts.out}",
+    given = f" ({' '.join(opts.up_args())})" if opts.up_args() else ""
+    print(f"catalogue: {len(names)} scenarios x safety off/on = {len(plan)} runs{given}, {where} -> {opts.out}",
           file=sys.stderr)
     t0 = time.monotonic()
     if executor:

@@ -23,7 +23,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
                          impairment=impairment_from_args(args), rate_scale=args.rate_scale,
                          vve=vve_from_args(args), deployment=args.deployment, allow_network=args.allow_network,
                          lockstep_barrier=args.lockstep_barrier,
-                         occlusion=None if args.occlusion is None else args.occlusion == "on")
+                         occlusion=None if args.occlusion is None else args.occlusion == "on",
+                         sensor=args.sensor)
         return up(opts)
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
@@ -170,7 +171,8 @@ def _cmd_catalogue(args: argparse.Namespace) -> int:
     names = [n for n in (args.scenarios or "").split(",") if n]
     try:
         return catalogue(CatalogueOptions(out=out, scenarios=names or None, jobs=args.jobs, progress=not args.quiet,
-                                          replace=args.replace, executor=args.executor))
+                                          replace=args.replace, executor=args.executor, sensor=args.sensor,
+                                          occlusion=args.occlusion))
     except ScenarioError as exc:
         print(f"rig: scenario error: {exc}", file=sys.stderr)
         return 2
@@ -311,6 +313,9 @@ def _add_up_parser(sub) -> None:
     u.add_argument("--occlusion", choices=["on", "off"], default=None,
                    help="the sensor's occlusion by the map's occluders and the other actors (overrides the "
                         "scenario's [sensor] occlusion; off: every actor in range and field of view is seen)")
+    u.add_argument("--sensor", choices=["ideal", "lidar"], default=None,
+                   help="the ECU's object list: ideal (the world's object sensor) or lidar (the world's virtual "
+                        "LiDAR, the ECU's perception); overrides the scenario's [sensor] kind")
     u.add_argument("--quiet", action="store_true", help="no progress line")
     u.add_argument("--deployment", type=Path, default=None, metavar="FILE",
                    help="which host each process runs on (TOML: [hosts.NAME] address, launch; [processes]); "
@@ -419,6 +424,10 @@ def _add_run_set_parsers(sub) -> None:
     c.add_argument("--executor", default="local", metavar="local|dask://HOST:PORT",
                    help="where the runs run: this machine's cores (default), or a Dask distributed scheduler's "
                         "workers")
+    c.add_argument("--sensor", choices=["ideal", "lidar"], default=None,
+                   help="every run with this sensor (rig up --sensor; default: each scenario's own)")
+    c.add_argument("--occlusion", choices=["on", "off"], default=None,
+                   help="every run with occlusion on or off (rig up --occlusion; default: each scenario's own)")
     c.add_argument("--replace", action="store_true", help="--out holds an earlier catalogue: remove it first")
     c.add_argument("--quiet", action="store_true", help="no progress line")
     c.set_defaults(func=_cmd_catalogue)

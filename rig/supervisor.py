@@ -34,7 +34,7 @@ from rig.vve import VveOptions, prepare_vve
 from runtime.control_plane import ControlPlane, key_source, open_session, write_credentials
 from runtime.errors import RigError, RigInitializationError, RigOperationError, RigTimeoutError
 from runtime.run_config import CanConfig, RunConfig
-from runtime.scenario import Scenario, load_scenario
+from runtime.scenario import SENSOR_KINDS, Scenario, load_scenario
 from transport.message_table import message_consumers
 from transport.udp_link import is_loopback
 
@@ -73,6 +73,7 @@ class UpOptions:
     progress: bool = True
     lateral: str | None = None                          # overrides the scenario's ecu.lateral
     occlusion: bool | None = None                       # overrides the scenario's [sensor] occlusion
+    sensor: str | None = None                           # overrides the scenario's [sensor] kind (ideal, lidar)
     impairment: dict = field(default_factory=dict)      # link -> ImpairmentSpec.to_dict()
     rate_scale: int = 1                                 # every periodic message sent this many times per cycle
     vve: VveOptions | None = None                     # VVE mode: a recorded GNSS trace plays the car
@@ -120,6 +121,11 @@ class Supervisor:
         if opts.occlusion is not None:
             self.scenario = dataclasses.replace(
                 self.scenario, sensor=dataclasses.replace(self.scenario.sensor, occlusion=opts.occlusion))
+        if opts.sensor is not None:
+            if opts.sensor not in SENSOR_KINDS:
+                raise ValueError(f"--sensor: expected one of {', '.join(SENSOR_KINDS)}, got {opts.sensor!r}")
+            self.scenario = dataclasses.replace(
+                self.scenario, sensor=dataclasses.replace(self.scenario.sensor, kind=opts.sensor))
         self._check_controllers()
         if opts.out is not None:
             check_output_dir(opts.out, "run", opts.replace)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
-from dataclasses import dataclass, field, asdict
+from dataclasses import dataclass, field, fields, asdict
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,12 @@ class Crosswalk:
     width_m: float = 3.0
 
 
+DEFAULT_OCCLUDER_HEIGHT_M = 2.0
+# an actor's height when the scenario does not give one (the LiDAR sees heights; typical adults,
+# a rider on a bicycle, a passenger car)
+DEFAULT_ACTOR_HEIGHT_M = {"pedestrian": 1.75, "bicyclist": 1.75, "vehicle": 1.5}
+
+
 @dataclass(frozen=True)
 class OccluderSpec:
     """Something the sensor cannot see through (a parked car, a building, a wall): a polygon in the
@@ -65,6 +71,7 @@ class OccluderSpec:
     ``polygon`` (its corners in order)."""
     name: str
     polygon_m: tuple[tuple[float, float], ...]
+    height_m: float = DEFAULT_OCCLUDER_HEIGHT_M   # what the LiDAR sees of it (the object sensor ignores heights)
 
 
 @dataclass(frozen=True)
@@ -108,11 +115,123 @@ class ActorSpec:
     # A recorded actor (VVE --vru-trace): the time of each path point after the trigger [s]; the
     # actor is where its recording was at that time, not driven by a speed profile.
     path_times_s: tuple[float, ...] | None = None
+    height_m: float = 1.75   # the loader fills in the kind's DEFAULT_ACTOR_HEIGHT_M when none is given
 
 
 # SensorSpec's detection-model fields (the scenario loader's [sensor] keys, the summary's sensor_model)
 DETECTION_MODEL_FIELDS = ("detection_probability", "position_noise_std_m", "velocity_noise_std_mps",
                           "misclassification_probability", "false_positives_per_s", "latency_s", "latency_jitter_s")
+
+
+SENSOR_KINDS = ("ideal", "lidar")   # the object list from the world, or the ECU's LiDAR perception
+_GRID_TOL = 1e-9           # in azimuth steps: a fov edge that is a multiple of the step is a ray
+
+
+def _finite_field(name: str, value) -> float:
+    if not _finite_number(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class LidarSpec:
+    """The virtual LiDAR (``virtual_env.lidar``, where its rays are described): a rotating scanner
+    of ``channels`` beams evenly spaced in elevation, one ray per ``horizontal_resolution_deg`` over
+    ``horizontal_fov_deg`` centred on the boresight, mounted at ``mount_*`` in the ego frame (x
+    forward, y left, origin at the ego footprint's centre; ``mount_z_m`` above the ground). The
+    defaults are a VLP-16-like sensor on the roof at 10 Hz. A bad field: ``ValueError`` whose
+    message begins with the field's name."""
+
+    channels: int = 16
+    lowest_elevation_deg: float = -15.0    # channel 0; channels evenly spaced up to highest
+    highest_elevation_deg: float = 15.0
+    horizontal_resolution_deg: float = 0.4
+    horizontal_fov_deg: float = 360.0      # centred on the boresight (mount yaw); 360 = full turn
+    range_m: float = 100.0                 # max slant range of a return
+    min_range_m: float = 0.5               # returns closer than this are dropped (the car's own body etc.)
+    rate_hz: float = 10.0                  # scans per second (used by callers; scan() is one instant)
+    range_noise_std_m: float = 0.02        # Gaussian along the ray
+    dropout_probability: float = 0.0       # each return lost with this probability
+    mount_x_m: float = 1.5                 # in the ego frame (x forward, y left), origin at the ego footprint centre
+    mount_y_m: float = 0.0
+    mount_z_m: float = 1.9                 # height above the ground
+    mount_yaw_rad: float = 0.0
+    record_every_scans: int = 1            # the recorder keeps every n-th scan's point cloud (/foxglove/lidar)
+
+    def __post_init__(self) -> None:
+        c = self.channels
+        if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or not 1 <= c <= 256:
+            raise ValueError(f"channels must be an integer in [1, 256] (the ring is uint8), got {c!r}")
+        object.__setattr__(self, "channels", int(c))
+        for f in ("lowest_elevation_deg", "highest_elevation_deg", "horizontal_resolution_deg",
+                  "horizontal_fov_deg", "range_m", "min_range_m", "rate_hz", "range_noise_std_m",
+                  "dropout_probability", "mount_x_m", "mount_y_m", "mount_z_m", "mount_yaw_rad"):
+            object.__setattr__(self, f, _finite_field(f, getattr(self, f)))
+        for f in ("lowest_elevation_deg", "highest_elevation_deg"):
+            if not -90.0 < getattr(self, f) < 90.0:
+                raise ValueError(f"{f} must be in (-90, 90), got {getattr(self, f)!r}")
+        if self.lowest_elevation_deg > self.highest_elevation_deg:
+            raise ValueError(f"lowest_elevation_deg ({self.lowest_elevation_deg!r}) must be "
+                             f"<= highest_elevation_deg ({self.highest_elevation_deg!r})")
+        if not 0.0 < self.horizontal_resolution_deg <= 360.0:
+            raise ValueError(f"horizontal_resolution_deg must be in (0, 360], "
+                             f"got {self.horizontal_resolution_deg!r}")
+        if not 0.0 < self.horizontal_fov_deg <= 360.0:
+            raise ValueError(f"horizontal_fov_deg must be in (0, 360], got {self.horizontal_fov_deg!r}")
+        if not self.range_m > 0.0:
+            raise ValueError(f"range_m must be > 0, got {self.range_m!r}")
+        if not 0.0 <= self.min_range_m < self.range_m:
+            raise ValueError(f"min_range_m must be in [0, range_m = {self.range_m!r}), "
+                             f"got {self.min_range_m!r}")
+        if not self.rate_hz > 0.0:
+            raise ValueError(f"rate_hz must be > 0, got {self.rate_hz!r}")
+        if not self.range_noise_std_m >= 0.0:
+            raise ValueError(f"range_noise_std_m must be >= 0, got {self.range_noise_std_m!r}")
+        if not 0.0 <= self.dropout_probability <= 1.0:
+            raise ValueError(f"dropout_probability must be in [0, 1], got {self.dropout_probability!r}")
+        if not self.mount_z_m > 0.0:
+            raise ValueError(f"mount_z_m must be > 0 (above the ground), got {self.mount_z_m!r}")
+        r = self.record_every_scans
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ValueError(f"record_every_scans must be a whole number >= 1, got {r!r}")
+        if self.range_m > 300.0:   # the wire's points reach +-327 m
+            raise ValueError(f"range_m must be <= 300 (the PointCloud datagram's reach), got {self.range_m!r}")
+        if abs(100.0 / self.rate_hz - round(100.0 / self.rate_hz)) > 1e-9:
+            raise ValueError(f"rate_hz must divide the 100 Hz world rate (50, 25, 20, 10, 5, ...), got {self.rate_hz!r}")
+        if self.rays_per_scan > 500_000:
+            raise ValueError(f"{self.rays_per_scan} rays per scan is more than the rig's 500,000")
+
+    def _azimuth_steps(self) -> tuple[int, int]:
+        """First multiple ``k0`` of the resolution and the number ``A`` of azimuths."""
+        res = self.horizontal_resolution_deg
+        if self.horizontal_fov_deg >= 360.0:
+            k0 = math.ceil(-180.0 / res - _GRID_TOL)
+            k1 = math.ceil(180.0 / res - _GRID_TOL) - 1            # +180 is -180: not twice
+        else:
+            k1 = math.floor(0.5 * self.horizontal_fov_deg / res + _GRID_TOL)
+            k0 = -k1
+        return k0, k1 - k0 + 1
+
+    @property
+    def elevations_rad(self) -> np.ndarray:
+        """Elevation of each channel (channels,), rad, ascending from channel 0."""
+        return np.radians(np.linspace(self.lowest_elevation_deg, self.highest_elevation_deg, self.channels))
+
+    @property
+    def azimuths_rad(self) -> np.ndarray:
+        """Azimuths (A,) in rad relative to the boresight, ascending, counter-clockwise positive."""
+        k0, n = self._azimuth_steps()
+        return np.radians((k0 + np.arange(n)) * self.horizontal_resolution_deg)
+
+    @property
+    def rays_per_scan(self) -> int:
+        """channels x A."""
+        return self.channels * self._azimuth_steps()[1]
+
+    @property
+    def points_per_s_max(self) -> float:
+        """Rays per second at ``rate_hz``: the most points the scanner can report."""
+        return self.rays_per_scan * self.rate_hz
 
 
 @dataclass(frozen=True)
@@ -134,6 +253,10 @@ class SensorSpec:
     false_positives_per_s: float = 0.0     # phantom objects in range and field of view (Poisson)
     latency_s: float = 0.0                 # a frame reaches the object list this much later ...
     latency_jitter_s: float = 0.0          # ... plus U(0, jitter), in order
+    # "ideal": the world's object list above; "lidar": the world sends LiDAR point clouds and the
+    # ECU's perception (ecu.perception) makes the object list (occlusion is then the scan's own)
+    kind: str = "ideal"
+    lidar: LidarSpec = field(default_factory=LidarSpec)
 
 
 @dataclass(frozen=True)
@@ -411,7 +534,7 @@ class _Loader:
     def actor(self, a: Any, w: str) -> ActorSpec:
         self.table(a, w)
         self.check_keys(a, w, {"id", "kind", "path", "speed_mps", "start_speed_mps", "accel_mps2",
-                               "length_m", "width_m", "trigger", "conflict_radius_m"})
+                               "length_m", "width_m", "height_m", "trigger", "conflict_radius_m"})
         kind = self.get(a, w, "kind", str)
         if kind not in ACTOR_KINDS:
             self.fail(f"{w}.kind", f"expected one of {ACTOR_KINDS}, got {kind!r}")
@@ -438,12 +561,14 @@ class _Loader:
             accel_mps2=self.positive(self.get(a, w, "accel_mps2", float, 2.0), f"{w}.accel_mps2"),
             conflict_radius_m=self.positive(self.get(a, w, "conflict_radius_m", float, 2.5),
                                             f"{w}.conflict_radius_m"),
+            height_m=self.positive(self.get(a, w, "height_m", float, DEFAULT_ACTOR_HEIGHT_M[kind]), f"{w}.height_m"),
         )
 
     def occluder(self, o: Any, w: str) -> OccluderSpec:
         self.table(o, w)
-        self.check_keys(o, w, {"name", "box", "polygon"})
+        self.check_keys(o, w, {"name", "box", "polygon", "height_m"})
         name = self.get(o, w, "name", str)
+        height = self.positive(self.get(o, w, "height_m", float, DEFAULT_OCCLUDER_HEIGHT_M), f"{w}.height_m")
         if ("box" in o) == ("polygon" in o):
             self.fail(w, "give either box = { x_m, y_m, yaw_rad, length_m, width_m } or polygon = [[x_m, y_m], ...]")
         if "box" in o:
@@ -456,7 +581,7 @@ class _Loader:
             c, s_ = math.cos(yaw), math.sin(yaw)
             pts = tuple((x + c * dl - s_ * dw, y + s_ * dl + c * dw)
                         for dl, dw in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)))
-            return OccluderSpec(name, pts)
+            return OccluderSpec(name, pts, height)
         pts = self.polyline(o, w, "polygon")
         if len(pts) < 3:
             self.fail(f"{w}.polygon", f"expected at least 3 corners, got {len(pts)}")
@@ -465,14 +590,18 @@ class _Loader:
         area2 = sum(a[0] * b[1] - b[0] * a[1] for a, b in zip(pts, pts[1:] + pts[:1]))
         if abs(area2) < 1e-9:
             self.fail(f"{w}.polygon", "has no area (its corners lie on one line)")
-        return OccluderSpec(name, pts)
+        return OccluderSpec(name, pts, height)
 
     def sensor(self, s: dict) -> SensorSpec:
         model = DETECTION_MODEL_FIELDS
         self.check_keys(s, "sensor", {"range_m", "fov_deg", "rate_hz", "mount_x_m", "occlusion",
-                                      "min_visible_fraction", *model})
+                                      "min_visible_fraction", "kind", "lidar", *model})
         d = SensorSpec()
+        kind = self.get(s, "sensor", "kind", str, d.kind)
+        if kind not in SENSOR_KINDS:
+            self.fail("sensor.kind", f"expected one of {', '.join(SENSOR_KINDS)}, got {kind!r}")
         spec = SensorSpec(
+            kind=kind, lidar=self.lidar(self.get(s, "sensor", "lidar", dict, {})),
             range_m=self.positive(self.get(s, "sensor", "range_m", float, d.range_m), "sensor.range_m"),
             fov_deg=self.positive(self.get(s, "sensor", "fov_deg", float, d.fov_deg), "sensor.fov_deg"),
             rate_hz=self.positive(self.get(s, "sensor", "rate_hz", float, d.rate_hz), "sensor.rate_hz"),
@@ -497,6 +626,17 @@ class _Loader:
         if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9:
             self.fail("sensor.rate_hz", f"must divide the 100 Hz world rate (100, 50, 25, 20, 10, ...), got {spec.rate_hz}")
         return spec
+
+    def lidar(self, t: dict) -> LidarSpec:
+        names = {f.name: f for f in fields(LidarSpec)}
+        self.check_keys(t, "sensor.lidar", set(names))
+        values = {k: self.get(t, "sensor.lidar", k, int if k in ("channels", "record_every_scans") else float)
+                  for k in t}
+        try:
+            return LidarSpec(**values)
+        except ValueError as exc:
+            key = next((k for k in names if str(exc).startswith(k)), "")
+            self.fail(f"sensor.lidar.{key}" if key else "sensor.lidar", str(exc))
 
     def end(self, e: dict) -> EndSpec:
         self.check_keys(e, "end", {"duration_s", "ego_route_progress_m", "stop_on_collision",
@@ -541,16 +681,18 @@ class _Loader:
                         tuple(StopSign(tuple(s["position_m"]), s["facing_yaw_rad"], s["lane_id"]) for s in m["stop_signs"]),
                         tuple(Crosswalk(tuple(c["start_m"]), tuple(c["end_m"]), c["width_m"])
                               for c in m.get("crosswalks", [])),
-                        tuple(OccluderSpec(o["name"], tup(o["polygon_m"])) for o in m.get("occluders", []))),
+                        tuple(OccluderSpec(o["name"], tup(o["polygon_m"]), o.get("height_m", DEFAULT_OCCLUDER_HEIGHT_M))
+                              for o in m.get("occluders", []))),
             ego=EgoSpec(Pose(**d["ego"]["start"]), d["ego"]["start_speed_mps"], tup(d["ego"]["route_m"]),
                         d["ego"]["speed_mps"], d["ego"]["length_m"], d["ego"]["width_m"]),
             actors=tuple(ActorSpec(a["actor_id"], a["kind"], tup(a["path_m"]), a["speed_mps"], a["length_m"],
                                    a["width_m"], Trigger(a["trigger"]["kind"], a["trigger"]["value"],
                                                          None if a["trigger"]["point_m"] is None else tuple(a["trigger"]["point_m"])),
                                    a["start_speed_mps"], a["accel_mps2"], a["conflict_radius_m"],
-                                   None if a.get("path_times_s") is None else tuple(a["path_times_s"]))
+                                   None if a.get("path_times_s") is None else tuple(a["path_times_s"]),
+                                   a.get("height_m", DEFAULT_ACTOR_HEIGHT_M.get(a["kind"], 1.75)))
                          for a in d["actors"]),
-            sensor=SensorSpec(**d["sensor"]), end=EndSpec(**d["end"]),
+            sensor=SensorSpec(**{**d["sensor"], "lidar": LidarSpec(**d["sensor"].get("lidar", {}))}), end=EndSpec(**d["end"]),
             pass_criteria=PassCriteria(**d["pass_criteria"]), ecu=EcuSpec(**d["ecu"]),
             vve=VveSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("vve", {}).items()}),
             plant=PlantSpec(**d.get("plant", {})),

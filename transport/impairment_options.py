@@ -19,7 +19,7 @@ LINKS: dict[str, tuple[str, str]] = {
     "ecu-plant": ("ecu", "plant"),     # actuation CAN
     "plant-ecu": ("plant", "ecu"),     # vehicle state CAN
     "ecu-world": ("ecu", "world"),     # ego state UDP
-    "world-ecu": ("world", "ecu"),     # object list UDP
+    "world-ecu": ("world", "ecu"),     # object list or LiDAR point cloud UDP
     "gnss-ecu": ("gnss", "ecu"),       # NMEA epochs UDP (VVE: the receiver, or the plant's emulated one)
     "gnss-world": ("gnss", "world"),
 }
@@ -28,7 +28,7 @@ LINK_MESSAGES: dict[str, tuple[str, ...]] = {
     "ecu-plant": ("SteeringCommand", "LongitudinalCommand"),
     "plant-ecu": ("VehicleDynamics", "VehicleMotion", "WheelSpeeds", "VehiclePosition", "VehicleHeading"),
     "ecu-world": ("EgoState",),
-    "world-ecu": ("ObjectList",),
+    "world-ecu": ("ObjectList", "PointCloud"),
     "gnss-ecu": ("GnssToEcu",),
     "gnss-world": ("GnssToWorld",),
 }

@@ -7,7 +7,7 @@ offset size field            meaning
 ====== ==== ================ ===========================================================
 0      4    magic            b"VVER"
 4      1    version          1
-5      1    msg_type         1 = EgoState, 2 = ObjectList
+5      1    msg_type         1 = EgoState, 2 = ObjectList, 3 = PointCloud
 6      2    flags            bit 0: valid (the sender's data is trustworthy)
 8      4    sequence         per sender and type, +1 per datagram, wraps at 2**32
 12     8    sender_time_ns   simulated time in lockstep, CLOCK_MONOTONIC in real time
@@ -23,6 +23,8 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 from typing import ClassVar
+
+import numpy as np
 
 MAGIC = b"VVER"
 VERSION = 1
@@ -186,12 +188,93 @@ class ObjectList:
                 "objects": [{k: getattr(o, k) for k in ObjectRecord.UNITS} for o in self.objects]}
 
 
-DATAGRAM_TYPES: dict[int, type] = {EgoState.MSG_TYPE: EgoState, ObjectList.MSG_TYPE: ObjectList}
+@dataclass(frozen=True)
+class PointCloud:
+    """World -> ECU: one part of a LiDAR scan, the returns in the SENSOR frame (x along the
+    boresight, y left, z up, origin at the sensor), the way a real LiDAR sends its packets.
+
+    A scan is split into ``parts`` datagrams sharing ``scan_id``; a receiver uses it once it holds
+    every part. ``pose_time_ns`` is the time of the ego pose the scan was taken from (the
+    EgoState's sender time the world had): the receiver places the points in the map with its own
+    ego pose of that time. Each point is x, y, z as i16 in centimetres (+-327 m, 1 cm steps) and
+    its channel (ring) as u8: 7 bytes.
+    """
+
+    MSG_TYPE: ClassVar[int] = 3
+    NAME: ClassVar[str] = "PointCloud"
+    SENDER: ClassVar[str] = "world"
+    RECEIVER: ClassVar[str] = "ecu"
+    RATE_HZ: ClassVar[float] = 10.0
+    PREFIX: ClassVar[struct.Struct] = struct.Struct("<IHHHq")  # scan_id, part, parts, count, pose_time_ns
+    POINT: ClassVar[np.dtype] = np.dtype([("x", "<i2"), ("y", "<i2"), ("z", "<i2"), ("ring", "u1")])
+    SCALE_M: ClassVar[float] = 0.01
+    MAX_ABS_M: ClassVar[float] = 32767 * 0.01
+    MAX_PER_DATAGRAM: ClassVar[int] = (MAX_DATAGRAM_BYTES - HEADER.size - CRC.size - 18) // 7
+
+    scan_id: int
+    pose_time_ns: int
+    points: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=PointCloud.POINT))  # POINT records
+    part: int = 0
+    parts: int = 1
+
+    def pack(self) -> bytes:
+        if len(self.points) > self.MAX_PER_DATAGRAM:
+            raise ValueError(f"{len(self.points)} points do not fit one datagram; use split()")
+        return self.PREFIX.pack(self.scan_id, self.part, self.parts, len(self.points),
+                                self.pose_time_ns) + np.ascontiguousarray(self.points, self.POINT).tobytes()
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "PointCloud":
+        if len(payload) < cls.PREFIX.size:
+            raise DatagramError(f"PointCloud payload is {len(payload)} bytes, shorter than its prefix")
+        scan_id, part, parts, count, pose_ns = cls.PREFIX.unpack_from(payload, 0)
+        expected = cls.PREFIX.size + count * cls.POINT.itemsize
+        if len(payload) != expected:
+            raise DatagramError(f"PointCloud says {count} points ({expected} bytes), payload has {len(payload)}")
+        if parts == 0 or part >= parts:
+            raise DatagramError(f"PointCloud part {part} of {parts} is impossible")
+        points = np.frombuffer(payload, dtype=cls.POINT, count=count, offset=cls.PREFIX.size)
+        return cls(scan_id, pose_ns, points, part, parts)
+
+    @classmethod
+    def points_of(cls, xyz_m: np.ndarray, ring: np.ndarray) -> np.ndarray:
+        """``xyz_m`` (N, 3) in m and ``ring`` (N,) as the wire's point records (rounded to 1 cm).
+        A coordinate beyond +-327 m does not fit: ValueError."""
+        xyz_m = np.asarray(xyz_m, dtype=np.float64).reshape(-1, 3)
+        if xyz_m.size and not (np.isfinite(xyz_m).all() and np.abs(xyz_m).max() <= cls.MAX_ABS_M):
+            raise ValueError(f"PointCloud coordinates must be finite and within +-{cls.MAX_ABS_M} m")
+        out = np.empty(len(xyz_m), dtype=cls.POINT)
+        q = np.rint(xyz_m / cls.SCALE_M).astype(np.int16)
+        out["x"], out["y"], out["z"] = q[:, 0], q[:, 1], q[:, 2]
+        out["ring"] = np.asarray(ring, dtype=np.uint8)
+        return out
+
+    @classmethod
+    def xyz_m(cls, points: np.ndarray) -> np.ndarray:
+        """The point records' coordinates as float32 (N, 3) in m."""
+        return np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float32) * np.float32(cls.SCALE_M)
+
+    @classmethod
+    def split(cls, scan_id: int, pose_time_ns: int, points: np.ndarray) -> list["PointCloud"]:
+        n = cls.MAX_PER_DATAGRAM
+        chunks = [points[i:i + n] for i in range(0, len(points), n)] or [points[:0]]
+        if len(chunks) > 0xFFFF:
+            raise ValueError(f"a scan of {len(points)} points needs {len(chunks)} datagrams, more than 65535")
+        return [cls(scan_id, pose_time_ns, c, i, len(chunks)) for i, c in enumerate(chunks)]
+
+    def recorded_form(self) -> dict:
+        # the points themselves are recorded once per scan by the world (/world/lidar), not per datagram
+        return {"scan_id": self.scan_id, "part": self.part, "parts": self.parts, "count": len(self.points),
+                "pose_time_ns": self.pose_time_ns}
+
+
+DATAGRAM_TYPES: dict[int, type] = {EgoState.MSG_TYPE: EgoState, ObjectList.MSG_TYPE: ObjectList,
+                                   PointCloud.MSG_TYPE: PointCloud}
 DATAGRAMS_BY_NAME: dict[str, type] = {t.NAME: t for t in DATAGRAM_TYPES.values()}
 
 
 def encode(msg, sequence: int, sender_time_ns: int, valid: bool = True) -> bytes:
-    """One datagram carrying ``msg`` (an :class:`EgoState` or :class:`ObjectList`)."""
+    """One datagram carrying ``msg`` (an :class:`EgoState`, :class:`ObjectList` or :class:`PointCloud`)."""
     payload = msg.pack()
     head = HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, FLAG_VALID if valid else 0,
                        sequence & 0xFFFFFFFF, int(sender_time_ns), len(payload), 0)
@@ -240,6 +323,8 @@ def json_schema(name: str) -> dict:
             k: ({"type": "string"} if k == "kind" else _number(u)) for k, u in ObjectRecord.UNITS.items()}}
         props = {"list_id": {"type": "integer"}, "part": {"type": "integer"},
                  "parts": {"type": "integer"}, "objects": {"type": "array", "items": obj}}
+    elif name == PointCloud.NAME:
+        props = {k: {"type": "integer"} for k in ("scan_id", "part", "parts", "count", "pose_time_ns")}
     else:
         raise ValueError(f"unknown datagram {name!r}; known: {sorted(DATAGRAMS_BY_NAME)}")
     return {"type": "object", "title": name, "properties": {**head, **props}}

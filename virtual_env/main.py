@@ -1,11 +1,13 @@
-"""The world process (the lab's CARLA PC): ego pose in over UDP, object lists out, verdict metrics.
+"""The world process (the lab's CARLA PC): ego pose in over UDP, object lists (or LiDAR scans) out, verdict metrics.
 
 Each frame: take the ECU's latest ego state datagram, step the :class:`~virtual_env.world.World`,
-and at the sensor's rate send the detections as an object list. Actor states, per-VRU metrics
+and at the sensor's rate send the detections as an object list, or (sensor kind "lidar") the
+virtual LiDAR's scan as PointCloud datagrams. Actor states, per-VRU metrics
 and events are recorded; the final report carries collision, minimum distance and the metrics.
 """
 from __future__ import annotations
 
+import base64
 import logging
 import sys
 
@@ -22,6 +24,14 @@ log = logging.getLogger("world")
 EGO_STALE_PERIODS = 10  # no ego state for 0.1 s: the world flags the ego as stale
 
 
+def scan_record(scan_id: int, pose_time_ns: int, sensor_pose, points) -> dict:
+    """A scan as the world records it on ``/world/lidar``: its points as the wire's point records
+    (``udp_codec.PointCloud.POINT``), base64, with the sensor's pose in the map (x, y, z, yaw)."""
+    return {"scan_id": int(scan_id), "pose_time_ns": int(pose_time_ns), "count": len(points),
+            "sensor_pose": [float(v) for v in sensor_pose],
+            "points_b64": base64.b64encode(points.tobytes()).decode("ascii")}
+
+
 class WorldProcess(RigProcess):
     name = "world"
 
@@ -30,7 +40,8 @@ class WorldProcess(RigProcess):
         self.world = World(self.scenario, cfg.dt_s, cfg.seed)
         self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("world"), cfg.udp_address("ecu"),
                                           allow_non_loopback=cfg.allow_network),
-                              sends=[udp_codec.ObjectList.NAME], receives=[udp_codec.EgoState.NAME],
+                              sends=[udp_codec.ObjectList.NAME, udp_codec.PointCloud.NAME],
+                              receives=[udp_codec.EgoState.NAME],
                               sent=self.sent, record=self.record,
                               impairments=build_impairments(cfg.options.get("impairment", {}), self.name, cfg.seed))
         self.readers = [self.udp]
@@ -47,6 +58,9 @@ class WorldProcess(RigProcess):
                             if vve.get("mode") == "replay" and "trace_duration_s" in vve else None)
         self.trace_ended_t_s: float | None = None
         self.list_id = 0
+        self.scan_id = 0
+        self.ego_pose_ns = 0   # the time of the ego pose the world holds (the EgoState's sender time)
+        self.lidar_record_every = self.scenario.sensor.lidar.record_every_scans
         self.ego_stale = False
         self.ego_stale_episodes = 0
         self._ego_seq = -1
@@ -66,6 +80,7 @@ class WorldProcess(RigProcess):
         p = self.tracker.pose_at(t_s)
         if p is not None:
             self.world.set_ego(EgoPose(p.x_m, p.y_m, p.yaw_rad, p.speed_mps))
+            self.ego_pose_ns = int(round(t_s * 1e9))   # the ECU's GNSS pose of the same instant
 
     def step(self, frame: int, t_s: float, frames_elapsed: int) -> dict:
         if self.gnss is not None:
@@ -75,6 +90,7 @@ class WorldProcess(RigProcess):
             if got is not None and got[0].sequence != self._ego_seq:
                 header, ego = got
                 self._ego_seq = header.sequence
+                self.ego_pose_ns = header.sender_time_ns
                 self.world.set_ego(EgoPose(ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps))
         res = self.world.step(frame, t_s, frames_elapsed)
         t_ns = int(round(t_s * 1e9))
@@ -99,6 +115,8 @@ class WorldProcess(RigProcess):
                 for part in udp_codec.ObjectList.split(self.list_id, res.detections):
                     self.udp.send(part, t_ns)
                 self.list_id += 1
+        if res.scan is not None:
+            self._send_scan(res.scan, t_ns)
         for event, detail in res.events:
             log.info("t=%.2f s %s %s", t_s, event, detail)
             self.record("/events", t_ns, {"source": self.name, "event": event, "detail": detail})
@@ -112,6 +130,17 @@ class WorldProcess(RigProcess):
         self.record("/telemetry/world", t_ns, tele)
         return {"done": res.done, "t_s": t_s, "ego_stale": self.ego_stale, "ego_speed_mps": self.world.ego.speed_mps,
                 "min_distance_m": self.world.min_distance_m(), "collision": self.world.collision_with is not None}
+
+    def _send_scan(self, scan, t_ns: int) -> None:
+        """The scan as PointCloud datagrams (--rate-scale N: N whole scans, each its own scan id);
+        every ``record_every_scans``-th scan also on ``/world/lidar`` (the recorder draws it)."""
+        points = udp_codec.PointCloud.points_of(scan.points_m, scan.ring)
+        if self.scan_id % (self.lidar_record_every * self.rate_scale) == 0:
+            self.record("/world/lidar", t_ns, scan_record(self.scan_id, self.ego_pose_ns, scan.sensor_pose, points))
+        for _ in range(self.rate_scale):
+            for part in udp_codec.PointCloud.split(self.scan_id, self.ego_pose_ns, points):
+                self.udp.send(part, t_ns)
+            self.scan_id += 1
 
     def report(self) -> dict:
         links = {"udp": self.udp.stats()}

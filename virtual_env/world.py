@@ -24,6 +24,7 @@ from runtime.scenario import Scenario
 from transport.udp_codec import ObjectRecord
 from virtual_env.actors import Polyline, ScriptedActor, make_actor
 from virtual_env.geometry import Footprint, footprints_intersect
+from virtual_env.lidar import LidarScan, Prism, VirtualLidar, prism_of_footprint, prism_of_polygon
 from virtual_env.metrics import DiscZone, RunMetrics
 from virtual_env.occlusion import Occluder
 from virtual_env.sensor import PHANTOM_ID_BASE, VirtualSensor
@@ -59,6 +60,7 @@ class EgoPose:
 @dataclass
 class WorldStep:
     detections: list[ObjectRecord] | None   # the object list; None on ticks without a sensor frame
+    scan: LidarScan | None = None           # the LiDAR's scan (sensor kind "lidar"); None on ticks without one
     events: list[tuple[str, dict]] = field(default_factory=list)
     done: bool = False
 
@@ -89,6 +91,16 @@ class World:
         # (seen, hidden, seen again) and when the last spell began
         self.first_detected: dict[int, dict] = {}
         self.sensor_every = int(round(1.0 / (s.rate_hz * dt_s)))
+        # sensor kind "lidar": the virtual LiDAR scans the actors and the occluders (its own generator,
+        # so the object sensor's draws are the same either way); the object sensor is then not used
+        self.lidar: VirtualLidar | None = None
+        if s.kind == "lidar":
+            self.lidar = VirtualLidar(s.lidar, rng=np.random.default_rng([seed, 2]))
+            self.lidar_every = int(round(1.0 / (s.lidar.rate_hz * dt_s)))
+            # the occluders never move: their solids are made once (labels -2, -3, ...: not actor ids)
+            self._static_prisms: list[Prism] = [prism_of_polygon(np.array(o.polygon_m), o.height_m, -2 - i)
+                                                for i, o in enumerate(scenario.map.occluders)]
+            self.scans = 0
         self.metrics = RunMetrics(pass_min_distance_m=scenario.pass_criteria.min_distance_m)
         st = scenario.ego.start
         self.ego = EgoPose(st.x_m, st.y_m, st.yaw_rad, scenario.ego.start_speed_mps)
@@ -161,7 +173,13 @@ class World:
             if goal is not None and self.progress_m >= goal and not self.finished:
                 self.finished = True
                 out.events.append(("ego_finished", {"t_s": t_s, "progress_m": self.progress_m}))
-        if frame % self.sensor_every == 0:
+        if self.lidar is not None:
+            if frame % self.lidar_every == 0:
+                prisms = self._static_prisms + [prism_of_footprint(self.actor_footprint(a), a.spec.height_m,
+                                                                   a.spec.actor_id) for a in self.actors]
+                out.scan = self.lidar.scan(ego_fp, prisms)
+                self.scans += 1
+        elif frame % self.sensor_every == 0:
             measured = self.sensor.detect(
                 ego_fp, [(a.spec.actor_id, a.spec.kind, self.actor_footprint(a), *a.velocity()) for a in self.actors])
             if self.latency_s > 0.0 or self.latency_jitter_s > 0.0:
@@ -240,4 +258,5 @@ class World:
                                              "first_detected": self.first_detected.get(v["actor_id"])}
                         for v in m["vrus"]},
                 "occlusion": self.sensor.actors_occlude, "occluders": len(self.sensor.occluders),
-                "false_positives": self.sensor.false_positives}
+                "false_positives": self.sensor.false_positives, "sensor_kind": self.sc.sensor.kind,
+                **({"lidar_scans": self.scans} if self.lidar is not None else {})}

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from .foxglove import (DOCS_LAYOUT, GNSS_FIX_TOPIC, SCENE_TOPICS, VVE_FRAME_TOPIC, check_layout,
+from .foxglove import (DOCS_LAYOUT, GNSS_FIX_TOPIC, LIDAR_TOPICS, SCENE_TOPICS, VVE_FRAME_TOPIC, check_layout,
                        foxglove_layout, write_docs_layout)
 from .html_page import key_figures, render_html
 from .read_run import RunView, load_run
@@ -105,7 +105,7 @@ def report(run_dir: Path, out: Path | None = None, progress: Callable[[str], Non
         rec = view.recording
         layout = foxglove_layout([c.actor_id for c in view.plotted_vrus()],
                                  scene=all(rec.has(t) for t in SCENE_TOPICS), gnss=rec.has(GNSS_FIX_TOPIC),
-                                 enu=rec.has(VVE_FRAME_TOPIC))
+                                 enu=rec.has(VVE_FRAME_TOPIC), lidar=all(rec.has(t) for t in LIDAR_TOPICS))
         problems = check_layout(layout, view.recording)
         layout_file = out / "foxglove_layout.json"
         layout_file.write_text(json.dumps(layout, indent=2) + "\n")

@@ -17,6 +17,7 @@ DOCS_LAYOUT_VRU_IDS = (1,)    # FARS 145's bicyclist
 SCENE_TOPICS = ("/foxglove/map", "/foxglove/scene", "/foxglove/tf")
 VVE_FRAME_TOPIC = "/foxglove/tf_static"
 GNSS_FIX_TOPIC = "/foxglove/gnss_fix"
+LIDAR_TOPICS = ("/foxglove/lidar", "/foxglove/perception")   # sensor kind lidar: the scans, the ECU's tracks
 
 
 def _plot_path(topic: str, path: str, label: str) -> dict:
@@ -44,10 +45,15 @@ def _mosaic(ids: list[str], direction: str):
             "splitPercentage": round(100.0 / len(ids), 1)}
 
 
-def _three_d_panel(enu: bool) -> dict:
+def _three_d_panel(enu: bool, lidar: bool = False) -> dict:
     """The 3D panel: the recorder's scene (map, actors' footprints, distance lines) seen from above
-    and behind the ego, following the ego frame; ``enu``: also the VVE run's ``enu`` frame."""
+    and behind the ego, following the ego frame; ``enu``: also the VVE run's ``enu`` frame;
+    ``lidar``: the LiDAR's point cloud (coloured by channel) and the ECU's tracked boxes."""
     topics = {t: {"visible": True} for t in SCENE_TOPICS + ((VVE_FRAME_TOPIC,) if enu else ())}
+    if lidar:
+        topics[LIDAR_TOPICS[0]] = {"visible": True, "pointSize": 2, "colorMode": "colormap", "colorField": "ring",
+                                   "colorMap": "turbo"}
+        topics[LIDAR_TOPICS[1]] = {"visible": True}
     return {"foxglovePanelTitle": "3D: map, actors' footprints, nearest and minimum distance (follows the ego)",
             "cameraState": {"distance": 45.0, "perspective": True, "phi": 45.0, "thetaOffset": -90.0,
                             "target": [0, 0, 0], "targetOffset": [8.0, 0, 0], "targetOrientation": [0, 0, 0, 1],
@@ -68,7 +74,8 @@ def _map_panel() -> dict:
             "topicColors": {}, "customTileUrl": ""}
 
 
-def foxglove_layout(vru_ids: Sequence[int], scene: bool = True, gnss: bool = False, enu: bool = False) -> dict:
+def foxglove_layout(vru_ids: Sequence[int], scene: bool = True, gnss: bool = False, enu: bool = False,
+                    lidar: bool = False) -> dict:
     """A Foxglove Studio layout (import it with Layouts > Import) for a run with these VRUs: a 3D
     panel of the recorder's scene (``scene``: a recording with the ``/foxglove/*`` scene channels;
     ``enu``: with the VVE frame transform), a Map panel of the GNSS fixes (``gnss``: a VVE run),
@@ -105,7 +112,7 @@ def foxglove_layout(vru_ids: Sequence[int], scene: bool = True, gnss: bool = Fal
               "splitPercentage": 38}
     views = []
     if scene:
-        cfg["3D!scene"] = _three_d_panel(enu)
+        cfg["3D!scene"] = _three_d_panel(enu, lidar)
         views.append("3D!scene")
     if gnss:
         cfg["map!gnss"] = _map_panel()

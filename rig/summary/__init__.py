@@ -43,6 +43,17 @@ def _sensor_model(spec, world: dict) -> dict | None:
     return {**set_, "false_positives": world.get("false_positives", 0)} if set_ else None
 
 
+def _sensor(spec, reports: dict) -> dict:
+    """Which sensor made the ECU's object list; with the LiDAR its scanner and the ECU's perception."""
+    if spec.kind != "lidar":
+        return {"kind": spec.kind}
+    li = spec.lidar
+    return {"kind": "lidar",
+            "lidar": {"channels": li.channels, "azimuths": round(li.horizontal_fov_deg / li.horizontal_resolution_deg),
+                      "rate_hz": li.rate_hz, "range_m": li.range_m, "scans": reports.get("world", {}).get("lidar_scans")},
+            "perception": reports.get("ecu", {}).get("perception")}
+
+
 def build_summary(sup, wall_total_s: float) -> dict:
     """``summary.json`` of the run the supervisor ``sup`` ran (its reports, options and timing)."""
     reports = sup.reports
@@ -71,6 +82,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "vru": world.get("vru", {}),
         "occlusion": bool(world.get("occlusion")), "occluders": world.get("occluders", 0),
         "sensor_model": _sensor_model(sup.scenario.sensor, world),
+        "sensor": _sensor(sup.scenario.sensor, reports),
         "crosswalks": world.get("crosswalks", []),
         "lateral": world.get("lateral", {}),
         **_timing(sup, sim_s, wall_total_s, reports),

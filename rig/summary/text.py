@@ -86,6 +86,19 @@ def _vrus_and_crosswalks(s: dict) -> list[str]:
              for vid, m in vrus[:MAX_VRU_LINES]]
     if len(vrus) > MAX_VRU_LINES:
         lines.append(f"   ... and {len(vrus) - MAX_VRU_LINES} more VRUs, further away (all in summary.json)")
+    sensor = s.get("sensor") or {}
+    if sensor.get("kind") == "lidar" and not sensor.get("perception"):
+        lines.append("   sensor: LiDAR; no report from the ECU's perception")
+    elif sensor.get("kind") == "lidar":
+        li, pe = sensor.get("lidar") or {}, sensor.get("perception") or {}
+        ms = pe.get("processing_ms") or {}
+        lines.append(f"   sensor: LiDAR {li.get('channels')} x {li.get('azimuths')} rays at {li.get('rate_hz'):g} Hz, "
+                     f"{li.get('scans')} scans; the ECU's perception of {pe.get('scans')} scans "
+                     f"({pe.get('mean_points_per_scan')} points each): {_num(ms.get('median'), 'ms')} median, "
+                     f"{_num(ms.get('p99'), 'ms')} p99, {_num(ms.get('max'), 'ms')} max; up to "
+                     f"{pe.get('max_objects')} objects"
+                     + "".join(f"; {pe[k]} {k.replace('_', ' ')}" for k in ("incomplete_scans", "scans_without_pose",
+                                                                          "bad_points") if pe.get(k)))
     if s.get("sensor_model"):
         m = s["sensor_model"]
         lines.append("   sensor model: " + ", ".join(f"{k} {v:g}" for k, v in m.items() if k != "false_positives")

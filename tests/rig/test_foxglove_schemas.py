@@ -30,7 +30,8 @@ T0_NS = 1_766_000_000_000_000_000
 TICK_NS = 10_000_000
 SCHEMA_OF = {"/foxglove/map": "foxglove.SceneUpdate", "/foxglove/scene": "foxglove.SceneUpdate",
              "/foxglove/tf": "foxglove.FrameTransform", "/foxglove/tf_static": "foxglove.FrameTransform",
-             "/foxglove/gnss_fix": "foxglove.LocationFix"}
+             "/foxglove/gnss_fix": "foxglove.LocationFix", "/foxglove/lidar": "foxglove.PointCloud",
+             "/foxglove/perception": "foxglove.SceneUpdate"}
 
 
 def decode_foxglove(path: Path) -> dict[str, list[tuple[int, int, dict]]]:
@@ -105,6 +106,18 @@ def _ped(k: int) -> tuple[float, float, float]:
     return -5.0 + 0.01 * k, 0.0, 0.0
 
 
+def _scan_record(k: int) -> dict:
+    from runtime.scenario import LidarSpec
+    from transport.udp_codec import PointCloud
+    from virtual_env.lidar import VirtualLidar, prism_of_footprint
+    from virtual_env.main import scan_record
+    x, y, yaw = _ego(k)
+    px, py, pyaw = _ped(k)
+    scan = VirtualLidar(LidarSpec(horizontal_resolution_deg=2.0), seed=k).scan(
+        Footprint(x, y, yaw, 4.8, 1.9), [prism_of_footprint(Footprint(px, py, pyaw, 0.5, 0.5), 1.75, 1)])
+    return scan_record(k, k * TICK_NS, scan.sensor_pose, PointCloud.points_of(scan.points_m, scan.ring))
+
+
 def _write_scene_run(run_dir: Path, ticks: int = 60, bad: bool = False, world_first: bool = False,
                      lockstep: bool = False) -> McapRecorder:
     """EgoState from the ECU each tick; the world's actors and its distances, computed from the ego
@@ -134,7 +147,15 @@ def _write_scene_run(run_dir: Path, ticks: int = 60, bad: bool = False, world_fi
             world.append(("/world/gnss_fix", t, json.dumps(
                 {"t_fix_utc_s": k * 0.01, "x_m": x, "y_m": y, "yaw_rad": yaw, "speed_mps": 10.0,
                  "quality": "RTK_FIXED", "lat_deg": 48.0 + 1e-6 * k, "lon_deg": 11.0, "height_m": 500.5}).encode()))
+        if k % 10 == 5:   # a LiDAR scan of the pedestrian from the ego, as the world records it; the ECU's track
+            world.append(("/world/lidar", t, json.dumps(_scan_record(k)).encode()))
+            rec.add_batch("ecu", encode_records([("/ecu/perception", t, json.dumps({"scan_id": k, "objects": [
+                {"object_id": 3, "kind": "pedestrian", "x_m": px, "y_m": py, "yaw_rad": 0.0, "vx_mps": 1.0,
+                 "vy_mps": 0.0, "length_m": 0.5, "width_m": 0.4}]}).encode())], tick(k)))
         if bad and k == 30:
+            cut = _scan_record(k)
+            cut["count"] += 1   # says one point more than it holds
+            world += [("/world/lidar", t, json.dumps(cut).encode())]
             world += [("/world/actors", t, b"not json"), ("/udp/EgoState", t + 1, b'{"x_m": 1.0}'),
                       ("/world/gnss_fix", t, json.dumps({"lat_deg": float("nan"), "lon_deg": 11.0}).encode())]
         rec.add_batch("world", encode_records(world, tick(k)))
@@ -162,9 +183,11 @@ def test_every_foxglove_channel_has_foxgloves_schema_and_every_message_decodes_w
     assert set(got) == set(TOPICS)
     counts = {t: len(v) for t, v in got.items()}
     assert counts == {"/foxglove/map": 1, "/foxglove/tf_static": 1, "/foxglove/tf": 60, "/foxglove/scene": 60,
-                      "/foxglove/gnss_fix": 6}
+                      "/foxglove/gnss_fix": 6, "/foxglove/lidar": 6, "/foxglove/perception": 6}
     assert rec.report()["foxglove"] == {"enabled": True, "written": counts, "unconvertible": {}}
-    assert sum(rec.per_topic.values()) == rec.records_written == 60 * 2 + 59 + 6 + sum(counts.values())
+    # the scans are written once, as Foxglove's point clouds; the ECU's tracks also as they came
+    assert "/world/lidar" not in rec.per_topic and rec.per_topic["/ecu/perception"] == 6
+    assert sum(rec.per_topic.values()) == rec.records_written == 60 * 2 + 59 + 6 + 6 + sum(counts.values())
     # every message in wall-clock time; the simulated time is publish_time, and inside it
     for msgs in got.values():
         for log_time, publish_time, _m in msgs:
@@ -246,13 +269,14 @@ def test_gnss_fixes_are_location_fixes_with_heading_and_velocity_in_enu(tmp_path
 def test_a_record_the_converter_cannot_read_is_counted_and_the_recording_goes_on(tmp_path):
     rec = _write_scene_run(tmp_path, bad=True)
     assert rec.report()["foxglove"]["unconvertible"] == {"/world/actors": 1, "/udp/EgoState": 1,
-                                                          "/world/gnss_fix": 1}
-    assert rec.bad_batches == 0 and rec.records_in == 60 * 2 + 59 + 6 + 3
+                                                          "/world/gnss_fix": 1, "/world/lidar": 1}
+    assert rec.bad_batches == 0 and rec.records_in == 60 * 2 + 59 + 6 + 6 + 6 + 4
     got = decode_foxglove(tmp_path / "run.mcap")
     assert len(got["/foxglove/scene"]) == 60 and len(got["/foxglove/gnss_fix"]) == 6
     with open(tmp_path / "run.mcap", "rb") as f:
         counts = Counter(c.topic for _, c, _ in make_reader(f).iter_messages())
     assert counts["/world/actors"] == 61 and counts["/udp/EgoState"] == 61   # the rig's channels keep them all
+    assert counts["/world/lidar"] == 1 and counts["/foxglove/lidar"] == 6   # the broken scan kept as it came
 
 
 def test_closest_points_of_two_boxes_are_as_far_apart_as_the_worlds_footprint_distance():
@@ -378,3 +402,31 @@ def test_a_vve_runs_fixes_are_location_fixes_and_the_layout_maps_them(vve_replay
     layout = json.loads((tmp_path / "report" / "foxglove_layout.json").read_text())
     assert {"3D!scene", "map!gnss"} <= set(layout["configById"])
     assert layout["configById"]["map!gnss"]["followTopic"] == GNSS_FIX_TOPIC
+
+
+def test_a_lidar_scan_is_drawn_where_the_sensor_saw_it(tmp_path):
+    """/foxglove/lidar holds the wire's points (1 cm steps) as float32 in the sensor frame, posed at
+    the sensor in ``map``: turned by the pose they lie on the pedestrian's box or the ground."""
+    import base64
+    import numpy as np
+    _write_scene_run(tmp_path, ticks=20)
+    (log_ns, pub_ns, cloud), _ = decode_foxglove(tmp_path / "run.mcap")["/foxglove/lidar"]
+    raw = _scan_record(5)
+    wire = np.frombuffer(base64.b64decode(raw["points_b64"]), dtype=[("x", "<i2"), ("y", "<i2"), ("z", "<i2"),
+                                                                      ("ring", "u1")])
+    assert pub_ns == 5 * TICK_NS and log_ns == T0_NS + pub_ns and cloud["frame_id"] == "map"
+    assert [f["name"] for f in cloud["fields"]] == ["x", "y", "z", "ring"] and cloud["point_stride"] == 13
+    pts = np.frombuffer(base64.b64decode(cloud["data"]), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                                                ("ring", "u1")])
+    assert len(pts) == raw["count"] == len(wire) > 100
+    for k in ("x", "y", "z"):
+        np.testing.assert_allclose(pts[k], wire[k] * 0.01, atol=1e-5)
+    sx, sy, sz, syaw = raw["sensor_pose"]
+    pose = cloud["pose"]
+    assert (pose["position"]["x"], pose["position"]["y"], pose["position"]["z"]) == pytest.approx((sx, sy, sz))
+    assert _yaw(pose["orientation"]) == pytest.approx(syaw)
+    c, s = math.cos(syaw), math.sin(syaw)
+    mx, my, mz = sx + c * pts["x"] - s * pts["y"], sy + s * pts["x"] + c * pts["y"], sz + pts["z"]
+    px, py, _ = _ped(5)
+    on_ped = (np.abs(mx - px) <= 0.35) & (np.abs(my - py) <= 0.35) & (mz <= 1.85)   # 0.1 m: 5 sigma of range noise
+    assert on_ped.sum() > 0 and np.all(on_ped | (np.abs(mz) < 0.1))   # the pedestrian or the ground

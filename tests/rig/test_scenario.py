@@ -95,3 +95,42 @@ def test_min_visible_fraction_must_be_a_share(tmp_path):
     text = FARS145.replace("rate_hz = 20.0", "rate_hz = 20.0\nocclusion = true\nmin_visible_fraction = 1.5", 1)
     with pytest.raises(ScenarioError, match=r"sensor.min_visible_fraction: must be in \(0, 1\]"):
         load_scenario(_write(tmp_path, text))
+
+
+# --- the LiDAR (issue 17): sensor kind, the scanner's settings, heights ----------------------------------
+def test_sensor_kind_and_lidar_settings_load_and_round_trip(tmp_path):
+    s = load_scenario("fars145")
+    assert s.sensor.kind == "ideal" and s.sensor.lidar.channels == 16 and s.actors[0].height_m == 1.75
+    text = FARS145.replace("rate_hz = 20.0", 'rate_hz = 20.0\nkind = "lidar"\n\n[sensor.lidar]\nchannels = 32\n'
+                           "horizontal_resolution_deg = 0.2\nmount_z_m = 2.1\nrecord_every_scans = 5", 1)
+    s = load_scenario(_write(tmp_path, text))
+    assert s.sensor.kind == "lidar"
+    assert (s.sensor.lidar.channels, s.sensor.lidar.horizontal_resolution_deg, s.sensor.lidar.mount_z_m,
+            s.sensor.lidar.record_every_scans) == (32, 0.2, 2.1, 5)
+    assert Scenario.from_dict(s.to_dict()) == s
+    heights = [o.height_m for o in load_scenario("fars220_corner_buildings").map.occluders]
+    assert heights == [10.0, 10.0] and load_scenario("fars310_parked_cars").map.occluders[0].height_m == 1.5
+
+
+@pytest.mark.parametrize("lidar, key, words", [
+    ("channels = 0", "sensor.lidar.channels", "an integer in [1, 256]"),
+    ("channels = 1.5", "sensor.lidar.channels", "an integer"),
+    ("lowest_elevation_deg = 20.0", "sensor.lidar.lowest_elevation_deg", "must be <= highest_elevation_deg"),
+    ("range_m = 400.0", "sensor.lidar.range_m", "<= 300"),
+    ("rate_hz = 7.0", "sensor.lidar.rate_hz", "divide the 100 Hz"),
+    ("dropout_probability = 2.0", "sensor.lidar.dropout_probability", "probability"),
+    ("mount_z_m = -1.0", "sensor.lidar.mount_z_m", "above the ground"),
+    ("horizontal_resolution_deg = 0.001\nchannels = 128", "sensor.lidar", "500,000"),
+    ("beams = 16", "sensor.lidar.beams", "unknown key"),
+])
+def test_bad_lidar_settings_are_named(tmp_path, lidar, key, words):
+    text = FARS145.replace("rate_hz = 20.0", f'rate_hz = 20.0\nkind = "lidar"\n\n[sensor.lidar]\n{lidar}', 1)
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(_write(tmp_path, text))
+    assert key in str(e.value) and words in str(e.value), str(e.value)
+
+
+def test_unknown_sensor_kind_is_named(tmp_path):
+    text = FARS145.replace("rate_hz = 20.0", 'rate_hz = 20.0\nkind = "radar"', 1)
+    with pytest.raises(ScenarioError, match=r"sensor.kind: expected one of ideal, lidar, got 'radar'"):
+        load_scenario(_write(tmp_path, text))

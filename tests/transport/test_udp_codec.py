@@ -114,3 +114,54 @@ def test_json_schema_covers_every_recorded_field():
     assert set(rec) <= set(u.json_schema("EgoState")["properties"])
     with pytest.raises(ValueError, match="unknown datagram"):
         u.json_schema("Nope")
+
+
+# --- PointCloud (sensor kind lidar) ------------------------------------------------------------------
+
+def _cloud(n, seed=0):
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-120.0, 120.0, (n, 3)), rng.integers(0, 64, n)
+
+
+def test_point_cloud_round_trip_to_a_centimetre_split_into_datagrams_that_fit():
+    import numpy as np
+    xyz, ring = _cloud(1000)
+    pts = u.PointCloud.points_of(xyz, ring)
+    parts = u.PointCloud.split(12, 987_654_321, pts)
+    assert len(parts) == math.ceil(1000 / u.PointCloud.MAX_PER_DATAGRAM) and {p.parts for p in parts} == {len(parts)}
+    got = []
+    for i, p in enumerate(parts):
+        d = u.encode(p, i, 5_000_000)
+        assert len(d) <= u.MAX_DATAGRAM_BYTES
+        header, m = u.decode(d)
+        assert (m.scan_id, m.pose_time_ns, m.part) == (12, 987_654_321, i)
+        got.append(m.points)
+    back = np.concatenate(got)
+    assert np.abs(u.PointCloud.xyz_m(back) - xyz).max() <= 0.005 + 1e-6   # rounded to 1 cm
+    assert (back["ring"] == ring).all()
+    assert u.PointCloud.split(0, 0, pts[:0])[0].parts == 1   # an empty scan is one empty datagram
+
+
+def test_point_cloud_refuses_points_the_wire_cannot_hold_and_damage_is_named():
+    import numpy as np
+    with pytest.raises(ValueError, match="327"):
+        u.PointCloud.points_of([[400.0, 0.0, 0.0]], [0])
+    with pytest.raises(ValueError, match="finite"):
+        u.PointCloud.points_of([[math.nan, 0.0, 0.0]], [0])
+    good = u.encode(u.PointCloud.split(1, 2, u.PointCloud.points_of(*_cloud(10)))[0], 0, 0)
+    head, payload = good[:u.HEADER.size], bytearray(good[u.HEADER.size:-4])
+    struct.pack_into("<H", payload, 8, 11)   # says 11 points, holds 10
+
+    def reseal(pl):
+        h = bytearray(head)
+        struct.pack_into("<H", h, 20, len(pl))
+        body = bytes(h) + bytes(pl)
+        return body + struct.pack("<I", zlib.crc32(body))
+    with pytest.raises(u.DatagramError, match="11 points"):
+        u.decode(reseal(payload))
+    payload = bytearray(good[u.HEADER.size:-4])
+    struct.pack_into("<HH", payload, 4, 3, 3)   # part 3 of 3
+    with pytest.raises(u.DatagramError, match="part 3 of 3"):
+        u.decode(reseal(payload))
+    assert np.isfinite(u.PointCloud.xyz_m(u.decode(good)[1].points)).all()
