@@ -10,8 +10,9 @@ controllers see, valid at the scan's time.
 
 Counted, never fatal: a scan that was still missing parts when a newer one completed
 (``incomplete``), one whose ego pose the ECU no longer holds (``no_pose``), and the perception's
-own bad points (NaN/inf, in its stats). Each scan's processing time goes into a 10 us histogram
-(an hour at 10 Hz would otherwise be 36,000 floats), for the summary's median, p99 and max.
+own bad points (NaN/inf, in its stats). Each scan's processing time, in wall time and in the
+thread's CPU time (the difference is time spent preempted on a busy machine), goes into a 10 us
+histogram (an hour at 10 Hz would otherwise be 36,000 floats), for the summary's median, p99 and max.
 """
 from __future__ import annotations
 
@@ -49,6 +50,10 @@ class LidarObjectSource:
         self.bad_points = 0
         self._time_hist = np.zeros(TIME_BINS, dtype=np.int64)
         self._time_max_ms = 0.0
+        # the same in this thread's CPU time: the wall time above includes being preempted on a busy
+        # machine, this is what the perception itself costs
+        self._cpu_hist = np.zeros(TIME_BINS, dtype=np.int64)
+        self._cpu_max_ms = 0.0
         self.last_stats: dict = {}
 
     def ego_sent(self, t_ns: int, ego: EgoState) -> None:
@@ -86,12 +91,14 @@ class LidarObjectSource:
             return None
         records = np.concatenate([parts[i].points for i in range(msg.parts)])
         t_s = header.sender_time_ns / 1e9
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         objects = self.perception.process(udp_codec.PointCloud.xyz_m(records), records["ring"],
                                           self.sensor_pose(*pose), t_s)
-        ms = (time.perf_counter() - t0) * 1e3
+        ms, cpu_ms = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
         self._time_hist[min(int(ms / TIME_BIN_MS), TIME_BINS - 1)] += 1
         self._time_max_ms = max(self._time_max_ms, ms)
+        self._cpu_hist[min(int(cpu_ms / TIME_BIN_MS), TIME_BINS - 1)] += 1
+        self._cpu_max_ms = max(self._cpu_max_ms, cpu_ms)
         self.scans += 1
         self.points += len(records)
         self.max_tracks = max(self.max_tracks, len(objects))
@@ -99,16 +106,21 @@ class LidarObjectSource:
         self.bad_points += int(self.last_stats.get("points_bad", 0))
         return objects
 
-    def _quantile_ms(self, q: float) -> float | None:
-        n = int(self._time_hist.sum())
+    @staticmethod
+    def _quantile_ms(hist: np.ndarray, q: float) -> float | None:
+        n = int(hist.sum())
         if n == 0:
             return None
-        i = int(np.searchsorted(np.cumsum(self._time_hist), q * n, side="left"))
+        i = int(np.searchsorted(np.cumsum(hist), q * n, side="left"))
         return round((i + 0.5) * TIME_BIN_MS, 3)
 
     def summary(self) -> dict:
         return {"scans": self.scans, "incomplete_scans": self.incomplete, "scans_without_pose": self.no_pose,
                 "mean_points_per_scan": round(self.points / self.scans, 1) if self.scans else None,
                 "bad_points": self.bad_points, "max_objects": self.max_tracks,
-                "processing_ms": {"median": self._quantile_ms(0.5), "p99": self._quantile_ms(0.99),
-                                  "max": round(self._time_max_ms, 3) if self.scans else None}}
+                "processing_ms": {"median": self._quantile_ms(self._time_hist, 0.5),
+                                  "p99": self._quantile_ms(self._time_hist, 0.99),
+                                  "max": round(self._time_max_ms, 3) if self.scans else None},
+                "processing_cpu_ms": {"median": self._quantile_ms(self._cpu_hist, 0.5),
+                                      "p99": self._quantile_ms(self._cpu_hist, 0.99),
+                                      "max": round(self._cpu_max_ms, 3) if self.scans else None}}

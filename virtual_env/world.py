@@ -174,7 +174,7 @@ class World:
                 self.finished = True
                 out.events.append(("ego_finished", {"t_s": t_s, "progress_m": self.progress_m}))
         if self.lidar is not None:
-            if frame % self.lidar_every == 0:
+            if frame % self.lidar_every == 0 and self.ego_known:   # no pose to scan from before the first
                 prisms = self._static_prisms + [prism_of_footprint(self.actor_footprint(a), a.spec.height_m,
                                                                    a.spec.actor_id) for a in self.actors]
                 out.scan = self.lidar.scan(ego_fp, prisms)

@@ -82,7 +82,9 @@ def _vrus_and_crosswalks(s: dict) -> list[str]:
                   key=lambda kv: math.inf if kv[1].get("min_distance_m") is None else kv[1]["min_distance_m"])
     lines = [f"   VRU {vid} ({m.get('kind', '?')}): min distance {_num(m.get('min_distance_m'), 'm')}, "
              f"min TTC {_num(m.get('min_ttc_s'), 's')}, time-to-zone gap {_num(m.get('min_time_to_zone_gap_s'), 's')}"
-             + _first_detected(m.get("first_detected"), s.get("occlusion"))
+             # the object sensor's first sight; with the LiDAR the ECU's tracks have no actor ids
+             + _first_detected(m.get("first_detected"), s.get("occlusion")
+                               and (s.get("sensor") or {}).get("kind") != "lidar")
              for vid, m in vrus[:MAX_VRU_LINES]]
     if len(vrus) > MAX_VRU_LINES:
         lines.append(f"   ... and {len(vrus) - MAX_VRU_LINES} more VRUs, further away (all in summary.json)")
@@ -91,11 +93,12 @@ def _vrus_and_crosswalks(s: dict) -> list[str]:
         lines.append("   sensor: LiDAR; no report from the ECU's perception")
     elif sensor.get("kind") == "lidar":
         li, pe = sensor.get("lidar") or {}, sensor.get("perception") or {}
-        ms = pe.get("processing_ms") or {}
+        ms, cpu = pe.get("processing_ms") or {}, pe.get("processing_cpu_ms") or {}
         lines.append(f"   sensor: LiDAR {li.get('channels')} x {li.get('azimuths')} rays at {li.get('rate_hz'):g} Hz, "
                      f"{li.get('scans')} scans; the ECU's perception of {pe.get('scans')} scans "
                      f"({pe.get('mean_points_per_scan')} points each): {_num(ms.get('median'), 'ms')} median, "
-                     f"{_num(ms.get('p99'), 'ms')} p99, {_num(ms.get('max'), 'ms')} max; up to "
+                     f"{_num(ms.get('p99'), 'ms')} p99, {_num(ms.get('max'), 'ms')} max (CPU "
+                     f"{_num(cpu.get('median'), 'ms')} median, {_num(cpu.get('p99'), 'ms')} p99); up to "
                      f"{pe.get('max_objects')} objects"
                      + "".join(f"; {pe[k]} {k.replace('_', ' ')}" for k in ("incomplete_scans", "scans_without_pose",
                                                                           "bad_points") if pe.get(k)))

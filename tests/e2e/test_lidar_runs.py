@@ -42,7 +42,7 @@ def test_fars145_with_the_lidar_pipeline_sees_the_bicyclist_and_the_safety_layer
     sensor = run.summary["sensor"]
     assert sensor["kind"] == "lidar" and sensor["lidar"]["channels"] == 16
     pe = sensor["perception"]
-    assert pe["scans"] >= 100 and pe["incomplete_scans"] == 0 and pe["bad_points"] == 0
+    assert pe["scans"] >= 100 and pe["incomplete_scans"] == pe["scans_without_pose"] == pe["bad_points"] == 0
     assert pe["processing_ms"]["p99"] is not None and "the ECU's perception of" in run.stdout
     udp = run.summary["links"]["udp"]["PointCloud"]
     assert udp["sent"] == udp["received"] > pe["scans"]   # a scan is many datagrams, none lost
