@@ -24,6 +24,7 @@ from ecu.controllers import make_controller
 from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, EgoState, MotionCommand, Route, TrackedObject, offset_route
 from ecu.lidar_objects import LidarObjectSource
+from ecu.prediction import ObjectPredictor
 from virtual_env.gnss_pose import GnssPoseTracker
 from runtime.process_loop import RigProcess, process_main
 from runtime.watchdog import InputWatchdog
@@ -83,6 +84,7 @@ class EcuProcess(RigProcess):
         self.last_steer_rad = 0.0
         self.objects: list[TrackedObject] = []
         self.objects_t_s = -math.inf
+        self.predictor = ObjectPredictor(sc.ecu.prediction, sc.ecu.prediction_horizon_s)
         self._parts: dict[int, dict[int, udp_codec.ObjectList]] = {}
         self.watchdog = InputWatchdog(recover_frames=WATCHDOG_RECOVER_FRAMES)
         self.steer_held_rad = 0.0
@@ -96,6 +98,7 @@ class EcuProcess(RigProcess):
             objects = self.lidar.on_part(header, msg)
             if objects is not None:
                 self.objects, self.objects_t_s = objects, header.sender_time_ns / 1e9
+                self.predictor.new_list(objects)
                 st = self.lidar.last_stats
                 self.record("/ecu/perception", header.sender_time_ns, {
                     "scan_id": msg.scan_id, "perception_time_us": round(1e3 * st.get("total_ms", 0.0)),
@@ -116,6 +119,7 @@ class EcuProcess(RigProcess):
         t_s = header.sender_time_ns / 1e9
         self.objects = [TrackedObject.from_record(o, t_s) for part in sorted(parts) for o in parts[part].objects]
         self.objects_t_s = t_s
+        self.predictor.new_list(self.objects)
 
     def _ego(self, t_s: float) -> EgoState | None:
         if self.vve is not None:
@@ -142,7 +146,7 @@ class EcuProcess(RigProcess):
             self.lidar.ego_sent(t_ns, ego)   # the pose the world will scan from
         objects = []
         if t_s - self.objects_t_s <= OBJECT_LIST_MAX_AGE_S:
-            objects = [o.predicted(t_s) for o in self.objects]
+            objects = self.predictor.at(self.objects, t_s)
         if frame % DECISION_PERIOD_FRAMES == 0:
             self.current, self.dbg_decision = self.decision.update(ego, objects, self.route)
         d = self.current

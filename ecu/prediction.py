@@ -13,17 +13,28 @@ Both predict from what the object list says of an object (position, velocity), i
   slow object's heading is noise). The estimate is limited to ``max_turn_rate_radps``.
 
 ``benchmarks/vru_prediction.py`` measures both against the world's ground truth over the
-catalogue (ADE / FDE at 1, 2 and 3 s). Neither is used by the safety filter yet: its barriers
-take each object's velocity as constant.
+catalogue (ADE / FDE at 1, 2 and 3 s).
+
+:class:`ObjectPredictor` is how the ECU uses them (``[ecu] prediction``): each frame it moves
+every object of the latest list on to the frame's time (the list's age) and, with CTRV, hands the
+controllers the velocity of the predicted arc's chord over ``horizon_s``,
+``(p(t + horizon) - p(t)) / horizon``. The safety filter's barriers extrapolate an object at
+constant velocity, so with that velocity they foresee a turning VRU where CTRV has it
+``horizon_s`` on, not on its tangent. With CV both are what the ECU always did.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from runtime.angles import wrap_angle
 
-__all__ = ["predict_cv", "predict_ctrv", "TurnRateEstimator"]
+if TYPE_CHECKING:
+    from ecu.interfaces import TrackedObject
+
+__all__ = ["predict_cv", "predict_ctrv", "TurnRateEstimator", "ObjectPredictor"]
 
 
 def predict_cv(x_m: float, y_m: float, vx_mps: float, vy_mps: float, horizon_s: float) -> tuple[float, float]:
@@ -76,3 +87,40 @@ class TurnRateEstimator:
         """Drop the objects not in ``keep_ids`` (no longer in the object list)."""
         for k in [k for k in self._last if k not in keep_ids]:
             del self._last[k]
+
+
+class ObjectPredictor:
+    """The ECU's object handling (module docstring): ``model`` "cv" or "ctrv"."""
+
+    def __init__(self, model: str = "cv", horizon_s: float = 1.0) -> None:
+        if model not in ("cv", "ctrv"):
+            raise ValueError(f"prediction model must be cv or ctrv, got {model!r}")
+        if not (math.isfinite(horizon_s) and horizon_s > 0.0):
+            raise ValueError(f"prediction horizon must be finite and > 0, got {horizon_s!r}")
+        self.model, self.horizon_s = model, float(horizon_s)
+        self.turn_rates = TurnRateEstimator()
+        self._rate: dict[int, float] = {}
+
+    def new_list(self, objects: "list[TrackedObject]") -> None:
+        """A new object list arrived: with CTRV, update each object's turn rate from it."""
+        if self.model != "ctrv":
+            return
+        self._rate = {o.object_id: self.turn_rates.update(o.object_id, o.t_s, o.vx_mps, o.vy_mps) for o in objects}
+        self.turn_rates.forget(self._rate)
+
+    def at(self, objects: "list[TrackedObject]", t_s: float) -> "list[TrackedObject]":
+        """The objects as the controllers get them at ``t_s``."""
+        if self.model == "cv":
+            return [o.predicted(t_s) for o in objects]
+        out = []
+        for o in objects:
+            w = self._rate.get(o.object_id, 0.0)
+            x, y = predict_ctrv(o.x_m, o.y_m, o.vx_mps, o.vy_mps, w, t_s - o.t_s)
+            # the velocity now (the arc's tangent turned on by w (t - t_obj)), then its chord over the horizon
+            turn = w * (t_s - o.t_s)
+            c, s = math.cos(turn), math.sin(turn)
+            vx, vy = c * o.vx_mps - s * o.vy_mps, s * o.vx_mps + c * o.vy_mps
+            hx, hy = predict_ctrv(x, y, vx, vy, w, self.horizon_s)
+            out.append(dataclasses.replace(o, t_s=t_s, x_m=x, y_m=y, vx_mps=(hx - x) / self.horizon_s,
+                                           vy_mps=(hy - y) / self.horizon_s))
+        return out

@@ -123,6 +123,7 @@ DETECTION_MODEL_FIELDS = ("detection_probability", "position_noise_std_m", "velo
                           "misclassification_probability", "false_positives_per_s", "latency_s", "latency_jitter_s")
 
 
+PREDICTION_MODELS = ("cv", "ctrv")   # ecu.prediction.ObjectPredictor's models
 SENSOR_KINDS = ("ideal", "lidar")   # the object list from the world, or the ECU's LiDAR perception
 _GRID_TOL = 1e-9           # in azimuth steps: a fov edge that is a multiple of the step is a ray
 
@@ -283,6 +284,11 @@ class EcuSpec:
     longitudinal: str = "speed_pi"
     safety: str = "hocbf_qp"
     params: dict = field(default_factory=dict)  # slot -> {param: value}
+    # how the ECU moves each object on before its controllers see it (ecu.prediction.ObjectPredictor):
+    # "cv" at constant velocity, "ctrv" at constant turn rate, the velocity then the chord's over
+    # prediction_horizon_s (what the safety filter's barriers extrapolate)
+    prediction: str = "cv"
+    prediction_horizon_s: float = 1.0
 
 
 # the plant's tyre and wheel models by name (plant.vehicle_params.TYRE_WHEEL_MODELS gives their
@@ -657,7 +663,8 @@ class _Loader:
                             self.get(p, "pass", "yield_at_crosswalks", bool, False))
 
     def ecu(self, e: dict) -> EcuSpec:
-        self.check_keys(e, "ecu", {"decision", "lateral", "longitudinal", "safety", "params"})
+        self.check_keys(e, "ecu", {"decision", "lateral", "longitudinal", "safety", "params", "prediction",
+                                   "prediction_horizon_s"})
         d = EcuSpec()
         params = self.get(e, "ecu", "params", dict, {})
         for slot, table in params.items():
@@ -665,10 +672,17 @@ class _Loader:
                 self.fail(f"ecu.params.{slot}", "expected one of decision, lateral, longitudinal, safety")
             if not isinstance(table, dict):
                 self.fail(f"ecu.params.{slot}", "expected a table of parameters")
+        prediction = self.get(e, "ecu", "prediction", str, d.prediction)
+        if prediction not in PREDICTION_MODELS:
+            self.fail("ecu.prediction", f"expected one of {', '.join(PREDICTION_MODELS)}, got {prediction!r}")
+        horizon = self.positive(self.get(e, "ecu", "prediction_horizon_s", float, d.prediction_horizon_s),
+                                "ecu.prediction_horizon_s")
+        if horizon > 10.0:
+            self.fail("ecu.prediction_horizon_s", f"must be <= 10 s, got {horizon}")
         return EcuSpec(self.get(e, "ecu", "decision", str, d.decision),
                        self.get(e, "ecu", "lateral", str, d.lateral),
                        self.get(e, "ecu", "longitudinal", str, d.longitudinal),
-                       self.get(e, "ecu", "safety", str, d.safety), params)
+                       self.get(e, "ecu", "safety", str, d.safety), params, prediction, horizon)
 
     # --- the supervisor's resolved form ---------------------------------------------------------
     def from_resolved(self, d: dict) -> Scenario:

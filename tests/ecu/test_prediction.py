@@ -45,3 +45,52 @@ def test_the_estimator_finds_the_turn_rate_of_a_circle_and_none_while_standing()
 def test_bad_estimator_settings():
     with pytest.raises(ValueError, match="smoothing"):
         TurnRateEstimator(smoothing=0.0)
+
+
+# --- the ECU's use of them: ObjectPredictor ([ecu] prediction) -----------------------------------------
+
+def _on_circle(t_s: float, r_m: float = 10.0, w: float = 0.5, oid: int = 4):
+    from ecu.interfaces import TrackedObject
+    a = w * t_s
+    return TrackedObject(oid, "bicyclist", t_s, r_m * math.sin(a), r_m * (1.0 - math.cos(a)), a,
+                         r_m * w * math.cos(a), r_m * w * math.sin(a), 1.8, 0.6)
+
+
+def test_cv_moves_objects_on_as_the_ecu_always_did():
+    from ecu.prediction import ObjectPredictor
+    p = ObjectPredictor("cv")
+    o = _on_circle(1.0)
+    p.new_list([o])
+    assert p.at([o], 1.07) == [o.predicted(1.07)]
+
+
+def test_ctrv_hands_the_filter_the_chord_of_the_predicted_arc():
+    """A bicyclist on a 10 m circle at 5 m/s (0.5 rad/s), reported at 20 Hz: after a second of
+    reports the velocity the controllers get is the chord's over the horizon: turned by w h / 2 from
+    the tangent, shorter by sin(w h / 2) / (w h / 2), and its position is on the circle."""
+    from ecu.prediction import ObjectPredictor
+    p = ObjectPredictor("ctrv", horizon_s=1.0)
+    for k in range(21):
+        o = _on_circle(0.05 * k)
+        p.new_list([o])
+    (got,) = p.at([o], 1.03)
+    truth = _on_circle(1.03)
+    assert math.hypot(got.x_m - truth.x_m, got.y_m - truth.y_m) < 0.01
+    half = 0.5 * 0.5 * 1.0
+    assert math.atan2(got.vy_mps, got.vx_mps) == pytest.approx(truth.yaw_rad + half, abs=0.01)
+    assert math.hypot(got.vx_mps, got.vy_mps) == pytest.approx(5.0 * math.sin(half) / half, rel=0.01)
+    far = _on_circle(2.03)
+    assert got.x_m + got.vx_mps == pytest.approx(far.x_m, abs=0.05)   # where it will be a horizon on
+    assert got.y_m + got.vy_mps == pytest.approx(far.y_m, abs=0.05)
+
+
+def test_ctrv_forgets_objects_that_left_the_list_and_refuses_bad_settings():
+    from ecu.prediction import ObjectPredictor
+    p = ObjectPredictor("ctrv")
+    p.new_list([_on_circle(0.0), _on_circle(0.0, oid=9)])
+    p.new_list([_on_circle(0.05)])
+    assert set(p.turn_rates._last) == {4}
+    with pytest.raises(ValueError, match="cv or ctrv"):
+        ObjectPredictor("kalman")
+    with pytest.raises(ValueError, match="horizon"):
+        ObjectPredictor("ctrv", horizon_s=0.0)

@@ -134,3 +134,15 @@ def test_unknown_sensor_kind_is_named(tmp_path):
     text = FARS145.replace("rate_hz = 20.0", 'rate_hz = 20.0\nkind = "radar"', 1)
     with pytest.raises(ScenarioError, match=r"sensor.kind: expected one of ideal, lidar, got 'radar'"):
         load_scenario(_write(tmp_path, text))
+
+
+def test_the_ecus_prediction_model_is_checked(tmp_path):
+    assert load_scenario("fars145").ecu.prediction == "cv"
+    text = FARS145.replace("\n[ecu]\n", '\n[ecu]\nprediction = "ctrv"\nprediction_horizon_s = 1.5\n', 1)
+    s = load_scenario(_write(tmp_path, text))
+    assert (s.ecu.prediction, s.ecu.prediction_horizon_s) == ("ctrv", 1.5) and Scenario.from_dict(s.to_dict()) == s
+    for bad, words in (('prediction = "kalman"', "ecu.prediction: expected one of cv, ctrv"),
+                       ("prediction_horizon_s = 0.0", "ecu.prediction_horizon_s: must be > 0"),
+                       ("prediction_horizon_s = 30.0", "ecu.prediction_horizon_s: must be <= 10 s")):
+        with pytest.raises(ScenarioError, match=words):
+            load_scenario(_write(tmp_path, FARS145.replace("\n[ecu]\n", f"\n[ecu]\n{bad}\n", 1)))
