@@ -85,7 +85,7 @@ import numpy as np
 from runtime.angles import wrap_angle
 from runtime.scenario import LidarSpec
 from virtual_env.geometry import Footprint, point_segment_distance
-from virtual_env.occlusion import _check_polygon   # the simple-ring check Occluder uses
+from virtual_env.occlusion import check_simple_polygon   # the simple-ring check Occluder uses too
 
 __all__ = [
     "GROUND_LABEL",
@@ -176,7 +176,7 @@ def prism_of_polygon(polygon_m, height_m: float, label: int) -> Prism:
     ValueError if the ring is not simple (the check :class:`~virtual_env.occlusion.Occluder` does)."""
     h = _height(height_m)
     try:
-        poly = _check_polygon(polygon_m)
+        poly = check_simple_polygon(polygon_m)
     except ValueError as exc:
         raise ValueError(f"prism_of_polygon: {exc}") from None
     return Prism(poly, 0.0, h, label)

@@ -29,6 +29,7 @@ from virtual_env.geometry import Footprint, corners_many, footprints_as_array, p
 
 __all__ = [
     "DEFAULT_MIN_VISIBLE_FRACTION",
+    "check_simple_polygon",
     "Occluder",
     "ray_visibility",
     "visible_fraction",
@@ -45,7 +46,7 @@ _CULL_M = 1e-6    # margins (m, rad) of the edge cull: it may keep an edge that 
 _CULL_RAD = 1e-6  # target, never drop one that can
 
 
-def _check_polygon(polygon_m) -> np.ndarray:
+def check_simple_polygon(polygon_m) -> np.ndarray:
     """The validated (N, 2) float copy of a simple polygon ring, read-only; ValueError otherwise."""
     p = np.array(polygon_m, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2:
@@ -109,7 +110,7 @@ class Occluder:
         if not isinstance(self.name, str):
             raise ValueError(f"Occluder.name must be a str, got {type(self.name).__name__}")
         try:
-            poly = _check_polygon(self.polygon_m)
+            poly = check_simple_polygon(self.polygon_m)
         except ValueError as exc:
             raise ValueError(f"Occluder {self.name!r}: {exc}") from None
         object.__setattr__(self, "polygon_m", poly)
