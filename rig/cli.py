@@ -243,7 +243,8 @@ def _cmd_osi(args: argparse.Namespace) -> int:
     except RigError as exc:
         print(f"rig osi: {exc}", file=sys.stderr)
         return 2
-    print(f"{res['path']}: {res['ground_truth_messages']} osi3.GroundTruth (OSI {res['osi_version']})"
+    print(f"{res['path']}: {res['ground_truth_messages']} osi3.GroundTruth, {res['sensor_messages']} SensorView and "
+          f"SensorData ({res['sensor_kind']} sensor) (OSI {res['osi_version']})"
           + ("" if res["recording_complete"] else "; the recording ends early: up to its last whole chunk")
           + (f"; {res['ticks_without_plant_state']} ticks without a plant state left out"
              if res["ticks_without_plant_state"] else ""))
@@ -452,7 +453,8 @@ def _add_run_set_parsers(sub) -> None:
                    help="folder for the report, new, empty or an earlier report, which is replaced "
                         "(default: RUN_DIR/report)")
     r.set_defaults(func=_cmd_report)
-    o = sub.add_parser("osi", help="a run's ground truth as ASAM OSI GroundTruth messages in an OSI MCAP trace")
+    o = sub.add_parser("osi", help="a run's ground truth and its sensor as ASAM OSI GroundTruth, SensorView and "
+                                   "SensorData messages in an OSI MCAP trace")
     o.add_argument("run", type=Path, metavar="RUN_DIR", help="the run's folder (the one that holds run.mcap)")
     o.add_argument("--out", type=Path, default=None, metavar="FILE.mcap",
                    help="the trace to write (default: RUN_DIR/osi_groundtruth.mcap; replaced if it exists)")
