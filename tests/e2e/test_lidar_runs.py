@@ -44,8 +44,9 @@ def test_fars145_with_the_lidar_pipeline_sees_the_bicyclist_and_the_safety_layer
     pe = sensor["perception"]
     assert pe["scans"] >= 100 and pe["incomplete_scans"] == pe["scans_without_pose"] == pe["bad_points"] == 0
     assert pe["processing_ms"]["p99"] is not None and "the ECU's perception of" in run.stdout
-    udp = run.summary["links"]["udp"]["PointCloud"]
-    assert udp["sent"] == udp["received"] > pe["scans"]   # a scan is many datagrams, none lost
+    udp = run.summary["links"]["udp"]
+    assert udp["PointCloud"]["sent"] == udp["PointCloud"]["received"] > pe["scans"]   # many per scan, none lost
+    assert "ObjectList" not in udp   # the world sends no object list with the LiDAR
     mcap = run.out / "run.mcap"
     clouds = _decode(mcap, ["/foxglove/lidar", "/foxglove/perception"])
     assert len(clouds["/foxglove/lidar"]) == sensor["lidar"]["scans"]   # every scan recorded

@@ -65,6 +65,9 @@ def test_recording_has_a_channel_per_message_and_counts_match_the_summary(which,
         assert f"/can/{name}" in counts, f"no channel for CAN message {name}"
         assert counts[f"/can/{name}"] == s["links"]["can"][name]["sent"] > 0
     for t in DATAGRAM_TYPES.values():
+        if t.NAME == "PointCloud":   # the LiDAR's (sensor kind lidar: tests/e2e/test_lidar_runs.py)
+            assert f"/udp/{t.NAME}" not in counts and t.NAME not in s["links"]["udp"]
+            continue
         assert counts[f"/udp/{t.NAME}"] == s["links"]["udp"][t.NAME]["sent"] > 0
     for kind in ("can", "udp"):
         for name, c in s["links"][kind].items():

@@ -58,7 +58,7 @@ def test_link_table_names_sender_dash_receiver_and_matches_the_dbc_and_the_datag
     assert list(LINK_MESSAGES["ecu-plant"]) == codec.messages_sent_by("ECU")
     assert list(LINK_MESSAGES["plant-ecu"]) == codec.messages_sent_by("PLANT")
     assert LINK_MESSAGES["ecu-world"] == (udp_codec.EgoState.NAME,)
-    assert LINK_MESSAGES["world-ecu"] == (udp_codec.ObjectList.NAME,)
+    assert LINK_MESSAGES["world-ecu"] == (udp_codec.ObjectList.NAME, udp_codec.PointCloud.NAME)   # ideal or LiDAR
     assert link_name("ecu", "plant") == "ecu-plant"
     with pytest.raises(ValueError, match="no link from 'plant' to 'world'.*ecu-plant, plant-ecu"):
         link_name("plant", "world")
