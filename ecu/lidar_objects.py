@@ -77,19 +77,15 @@ class LidarObjectSource:
 
     def on_part(self, header: udp_codec.Header, msg: udp_codec.PointCloud) -> list[TrackedObject] | None:
         """Take one datagram; when it completes its scan, the scan's objects (else None)."""
-        parts = self._parts.setdefault(msg.scan_id, {})
-        parts[msg.part] = msg
-        if len(parts) < msg.parts:
+        parts, given_up = udp_codec.gather_part(self._parts, msg.scan_id, msg.part, msg.parts, msg)
+        if parts is None:
             return None
-        del self._parts[msg.scan_id]
-        for stale in [k for k in self._parts if k < msg.scan_id]:
-            del self._parts[stale]
-            self.incomplete += 1
+        self.incomplete += given_up
         pose = self._pose_at(msg.pose_time_ns)
         if pose is None:
             self.no_pose += 1
             return None
-        records = np.concatenate([parts[i].points for i in range(msg.parts)])
+        records = np.concatenate([p.points for p in parts])
         t_s = header.sender_time_ns / 1e9
         t0, c0 = time.perf_counter(), time.thread_time()
         objects = self.perception.process(udp_codec.PointCloud.xyz_m(records), records["ring"],

@@ -109,15 +109,11 @@ class EcuProcess(RigProcess):
             return
         if not isinstance(msg, udp_codec.ObjectList):
             return
-        parts = self._parts.setdefault(msg.list_id, {})
-        parts[msg.part] = msg
-        if len(parts) < msg.parts:
+        parts, _ = udp_codec.gather_part(self._parts, msg.list_id, msg.part, msg.parts, msg)
+        if parts is None:
             return
-        del self._parts[msg.list_id]
-        for stale in [k for k in self._parts if k < msg.list_id]:
-            del self._parts[stale]
         t_s = header.sender_time_ns / 1e9
-        self.objects = [TrackedObject.from_record(o, t_s) for part in sorted(parts) for o in parts[part].objects]
+        self.objects = [TrackedObject.from_record(o, t_s) for part in parts for o in part.objects]
         self.objects_t_s = t_s
         self.predictor.new_list(self.objects)
 

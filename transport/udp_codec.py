@@ -273,6 +273,22 @@ DATAGRAM_TYPES: dict[int, type] = {EgoState.MSG_TYPE: EgoState, ObjectList.MSG_T
 DATAGRAMS_BY_NAME: dict[str, type] = {t.NAME: t for t in DATAGRAM_TYPES.values()}
 
 
+def gather_part(pending: dict[int, dict[int, object]], whole_id: int, part: int, parts: int,
+                msg) -> tuple[list | None, int]:
+    """A multi-part datagram (an ObjectList's ``list_id``, a PointCloud's ``scan_id``) into its
+    whole: ``pending`` holds the parts so far by id. Returns the whole's parts in part order once
+    it holds ``parts`` of them (else None), and how many older, still incomplete wholes it gave up."""
+    got = pending.setdefault(whole_id, {})
+    got[part] = msg
+    if len(got) < parts:
+        return None, 0
+    del pending[whole_id]
+    stale = [k for k in pending if k < whole_id]
+    for k in stale:
+        del pending[k]
+    return [got[k] for k in sorted(got)], len(stale)
+
+
 def encode(msg, sequence: int, sender_time_ns: int, valid: bool = True) -> bytes:
     """One datagram carrying ``msg`` (an :class:`EgoState`, :class:`ObjectList` or :class:`PointCloud`)."""
     payload = msg.pack()

@@ -165,3 +165,15 @@ def test_point_cloud_refuses_points_the_wire_cannot_hold_and_damage_is_named():
     with pytest.raises(u.DatagramError, match="part 3 of 3"):
         u.decode(reseal(payload))
     assert np.isfinite(u.PointCloud.xyz_m(u.decode(good)[1].points)).all()
+
+
+def test_gather_part_joins_a_whole_in_part_order_and_gives_up_older_incomplete_ones():
+    pending = {}
+    assert u.gather_part(pending, 5, 1, 3, "5b") == (None, 0)
+    assert u.gather_part(pending, 6, 0, 2, "6a") == (None, 0)
+    assert u.gather_part(pending, 6, 1, 2, "6b") == (["6a", "6b"], 1)   # 5 is given up, incomplete
+    assert pending == {}
+    assert u.gather_part(pending, 7, 0, 1, "7") == (["7"], 0)
+    # a part that says another part count (a peer's bug) does not crash the join
+    assert u.gather_part(pending, 8, 2, 3, "8c") == (None, 0)
+    assert u.gather_part(pending, 8, 0, 2, "8a") == (["8a", "8c"], 0)
