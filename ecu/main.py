@@ -23,7 +23,6 @@ from ecu.actuation import accel_to_torques
 from ecu.controllers import make_controller
 from ecu.crosswalk_guard import CrosswalkGuard
 from ecu.interfaces import Decision, EgoState, MotionCommand, Route, TrackedObject, offset_route
-from ecu.lidar_objects import LidarObjectSource
 from ecu.prediction import ObjectPredictor
 from virtual_env.gnss_pose import GnssPoseTracker
 from runtime.process_loop import RigProcess, process_main
@@ -56,7 +55,10 @@ class EcuProcess(RigProcess):
         imps = build_impairments(cfg.options.get("impairment", {}), self.name, cfg.seed)
         self.can = CanLinkEnd.open(cfg.can, "ECU", self.sent, self.record, imps, repeat=self.rate_scale)
         # the object list: the world's (sensor kind "ideal"), or the ECU's own from the LiDAR's scans
-        self.lidar = LidarObjectSource(sc.sensor.lidar) if sc.sensor.kind == "lidar" else None
+        self.lidar = None
+        if sc.sensor.kind == "lidar":
+            from ecu.lidar_objects import LidarObjectSource   # scipy and filterpy: 0.6 s of start-up otherwise
+            self.lidar = LidarObjectSource(sc.sensor.lidar)
         self.objects_message = udp_codec.PointCloud.NAME if self.lidar else udp_codec.ObjectList.NAME
         self.udp = UdpLinkEnd(UdpEndpoint(cfg.udp_address("ecu"), cfg.udp_address("world"),
                                           allow_non_loopback=cfg.allow_network),

@@ -55,7 +55,7 @@ from mcap.writer import CompressionType, Writer
 from recorder.channels import schema_for
 from recorder.chunk_index_spool import spool_chunk_indexes
 from recorder.recovery import PROGRESS, PROGRESS_FILE, TIME_METADATA
-from runtime.control_plane import TICK_TOPIC, ControlPlane, decode_records, key_source, open_session
+from runtime.control_plane import ControlPlane, decode_records, key_source, open_session, split_ticks
 from runtime.run_config import RunConfig
 
 log = logging.getLogger("recorder")
@@ -177,15 +177,13 @@ class McapRecorder:
             self.bad_batches += 1
             log.warning("dropped a malformed record batch from %s: %s", source, exc)
             return
-        tick = None
-        if records and records[0][0] == TICK_TOPIC:
-            tick, records = records[0][1], records[1:]
-        self.per_source[source] += len(records)
-        self.records_in += len(records)
-        if tick is not None and source in self._merge_rank:
-            self._merge_in(source, tick, records)
-        else:
-            self._write_batch(records)
+        for tick, part in split_ticks(records):
+            self.per_source[source] += len(part)
+            self.records_in += len(part)
+            if tick is not None and source in self._merge_rank:
+                self._merge_in(source, tick, part)
+            else:
+                self._write_batch(part)
         # The chunk closes (and goes to the kernel) every CHUNK_MAX_AGE_S: what a kill -9 can lose,
         # against one index entry in memory per chunk (see the module docstring)
         self._candump.flush()
@@ -196,9 +194,10 @@ class McapRecorder:
     # Lockstep: the processes' batches reach the recorder in no fixed order across processes (the
     # ticks travel on the barrier, the batches on Zenoh), so they wait here and are written tick by
     # tick, each tick's in the order of ``lockstep_processes``: the same file whatever the arrival
-    # order. A process sends at most one batch per tick, in order, so once every process has sent a
-    # batch of tick k or later, all batches up to k are in. One that goes quiet would hold the rest
-    # back: beyond MERGE_WINDOW_TICKS waiting, the oldest tick is written anyway (counted).
+    # order. A process sends each tick's records once, in tick order (several ticks to a batch), so
+    # once every process has sent records of tick k or later, all records up to k are in. One that
+    # goes quiet would hold the rest back: beyond MERGE_WINDOW_TICKS waiting, the oldest tick is
+    # written anyway (counted).
     MERGE_WINDOW_TICKS = 200
 
     def _merge_in(self, source: str, tick: int, records: list) -> None:

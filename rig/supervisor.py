@@ -25,6 +25,7 @@ from datetime import datetime
 from pathlib import Path
 
 from runtime.child_process import die_with_parent
+from runtime.clock import process_start_monotonic
 from runtime.lockstep_barrier import RESEND_S, UdpBarrierServer, ZenohBarrierServer
 from runtime.output_dir import check_output_dir, make_output_dir
 from rig.deployment import Deployment, load_deployment
@@ -112,6 +113,8 @@ def _check_lateral_option(name: str) -> None:
 class Supervisor:
     def __init__(self, opts: UpOptions) -> None:
         self.opts = opts
+        self.started_mono = process_start_monotonic()   # `rig up` itself, interpreter included
+        self.first_tick_mono: float | None = None        # lockstep tick 0 sent; real time: frame 0's instant
         # Everything is checked before the run folder is made: a run that cannot start leaves nothing.
         self.scenario: Scenario = load_scenario(opts.scenario)
         if opts.lateral:
@@ -409,6 +412,7 @@ class Supervisor:
             barrier.start(self.lockstep_names, ACK_TIMEOUT_S, waiting)
         except TimeoutError as exc:
             raise RigTimeoutError(str(exc)) from None
+        self.first_tick_mono = time.monotonic()
         for k in range(max_frames):
             if self._interrupted:
                 raise RigOperationError("interrupted by the user")
@@ -443,8 +447,11 @@ class Supervisor:
                     continue
                 src, ack = got
                 if ack.get("k") != k:
-                    if src not in pending and isinstance(ack.get("k"), int) and ack["k"] < k:
-                        continue   # the repeat of an acknowledgement that had arrived after all
+                    if isinstance(ack.get("k"), int) and ack["k"] < k:
+                        # the repeat of an acknowledgement that had arrived after all: a slow process
+                        # answers the tick sent again after RESEND_S with the acknowledgement it sent
+                        # (found on UML's one slow CPU, where a tick can take longer than RESEND_S)
+                        continue
                     raise RigOperationError(f"{src} acknowledged tick {ack.get('k')} while tick {k} ran")
                 if src not in pending:
                     continue       # the same acknowledgement twice (a tick sent again)
@@ -469,6 +476,7 @@ class Supervisor:
 
     def _run_realtime(self, max_frames: int) -> None:
         t0_ns = time.monotonic_ns() + 300_000_000
+        self.first_tick_mono = t0_ns / 1e9
         self.cp.put_json({"op": "start", "t0_ns": t0_ns}, "cmd")
         try:
             self._pace_realtime(t0_ns, max_frames)

@@ -10,6 +10,7 @@ Lockstep: the supervisor's ticks are the clock; nothing is ever late.
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -85,3 +86,17 @@ class Ratekeeper:
     def remaining_s(self) -> float:
         """Time left before the next frame's deadline (negative when late)."""
         return (self.t0_ns + (self.frame + 1) * self.period_ns - time.monotonic_ns()) / 1e9
+
+
+def process_start_monotonic() -> float:
+    """When this process started, on time.monotonic()'s clock (to the kernel's 10 ms tick): the
+    interpreter's own start-up counts, which a time taken at the first line of code would miss.
+    CLOCK_BOOTTIME and /proc's start time count from boot; CLOCK_MONOTONIC only differs by time
+    suspended, which a running process did not spend."""
+    try:
+        with open("/proc/self/stat", "rb") as f:
+            start_ticks = int(f.read().rsplit(b")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
+        return time.monotonic()
+    age_s = time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    return time.monotonic() - max(0.0, age_s)

@@ -47,6 +47,9 @@ def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[st
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "false")
+    # open() would wait this long (500 ms by default, a quarter of the rig's start-up) for peers
+    # found by scouting, which is off
+    c.insert_json5("scouting/delay", "0")
     c.insert_json5("listen/endpoints", json.dumps(listen or []))
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
     if auth_file:
@@ -140,8 +143,9 @@ def key_source(key: str) -> str:
     return key.rsplit("/", 1)[-1]
 
 
-# A lockstep batch starts with a record of this (empty) topic whose time field is the tick k it
-# was made in: the recorder merges the processes' batches tick by tick (recorder.main).
+# In lockstep, each tick's records in a batch are led by a record of this (empty) topic whose time
+# field is the tick k they were made in (a batch holds one or more ticks): the recorder merges the
+# processes' records tick by tick (recorder.main).
 TICK_TOPIC = ""
 
 
@@ -156,6 +160,20 @@ def encode_records(records: list[tuple[str, int, bytes]], tick: int | None = Non
         out += tb
         out += data
     return bytes(out)
+
+
+def split_ticks(records: list[tuple[str, int, bytes]]) -> list[tuple[int | None, list[tuple[str, int, bytes]]]]:
+    """A decoded batch as (tick, its records) in order; records before any tick marker (real time)
+    have tick None."""
+    out: list[tuple[int | None, list]] = []
+    for rec in records:
+        if rec[0] == TICK_TOPIC:
+            out.append((rec[1], []))
+        else:
+            if not out:
+                out.append((None, []))
+            out[-1][1].append(rec)
+    return out
 
 
 def decode_records(batch: bytes) -> Iterator[tuple[str, int, bytes]]:

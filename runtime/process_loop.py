@@ -30,6 +30,10 @@ from runtime.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
+# Records go to the recorder in one Zenoh put per this many frames (0.1 s): a put wakes the router
+# and the recorder, and one per frame and process cost more CPU than the frame's records. A
+# process killed with SIGKILL loses at most these frames' records; any other end flushes them.
+RECORD_BATCH_FRAMES = 10
 INPUT_TIMEOUT_S = 10.0      # lockstep: inputs that were sent but have not arrived by then are lost
 SUPERVISOR_TIMEOUT_S = 30.0  # lockstep: no tick for this long means the supervisor is gone
 FINAL_DRAIN_TIMEOUT_S = 2.0
@@ -63,6 +67,9 @@ class RigProcess:
         self.readers: list[InputReader] = []
         self.sent: dict[str, int] = {}
         self._records: list[tuple[str, int, bytes]] = []
+        self._batch = bytearray()       # encoded frames not yet put (see RECORD_BATCH_FRAMES)
+        self._batch_records = 0
+        self._batch_frames = 0
         self.records_published = 0
         self.stop_requested = False
         self.clock_stats = ClockStats()
@@ -100,12 +107,20 @@ class RigProcess:
         self._records.append((topic, t_ns, json.dumps(data, separators=(",", ":")).encode()))
 
     # --- the loop ---------------------------------------------------------------------------------
-    def _flush_records(self, tick: int | None = None) -> None:
-        """The records so far as one batch; lockstep batches say their tick (the recorder merges by it)."""
+    def _flush_records(self, tick: int | None = None, final: bool = False) -> None:
+        """The frame's records join the batch (lockstep: led by their tick, which the recorder merges
+        by); every RECORD_BATCH_FRAMES frames, and at the end, the batch goes to the recorder."""
         if self._records:
-            self.cp.put_bytes(encode_records(self._records, tick), "rec", self.name)
-            self.records_published += len(self._records)
+            self._batch += encode_records(self._records, tick)
+            self._batch_records += len(self._records)
             self._records = []
+        self._batch_frames += 1
+        if self._batch and (final or self._batch_frames >= RECORD_BATCH_FRAMES):
+            self.cp.put_bytes(bytes(self._batch), "rec", self.name)
+            self.records_published += self._batch_records
+            self._batch.clear()
+            self._batch_records = 0
+            self._batch_frames = 0
 
     def _health(self, state: str, **extra) -> None:
         self.cp.put_json({"state": state, "pid": os.getpid(), **extra}, "health", self.name)
@@ -156,7 +171,7 @@ class RigProcess:
         finally:
             try:
                 # after the last tick (lockstep: as the tick after it, so that it is merged last)
-                self._flush_records(None if self._barrier is None else self._last_tick + 1)
+                self._flush_records(None if self._barrier is None else self._last_tick + 1, final=True)
                 self.cp.put_json({"sent": self.sent, "records": self.records_published,
                                   "clock": {**self.clock_stats.summary(), **self._step_cpu()}, **self.report()},
                                  "report", self.name)

@@ -14,11 +14,11 @@ and nothing in this rig may send traffic anywhere but loopback.
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, Callable
 
 import can
 
-__all__ = ["ARPHRD_CAN", "DEFAULT_CHANNEL", "open_can_bus", "vcan_available"]
+__all__ = ["ARPHRD_CAN", "DEFAULT_CHANNEL", "frame_batch_sender", "open_can_bus", "vcan_available"]
 
 DEFAULT_CHANNEL = "vcan0"
 ARPHRD_CAN = 280  # link type of CAN network devices in /sys/class/net/<dev>/type
@@ -34,6 +34,24 @@ def vcan_available(channel: str = DEFAULT_CHANNEL) -> bool:
             return int(handle.read().strip()) == ARPHRD_CAN
     except (OSError, ValueError):
         return False
+
+
+def frame_batch_sender(bus: can.BusABC) -> Callable[[list[can.Message]], None]:
+    """How to put several frames on ``bus`` at once, in order. python-can's socketcand client: all
+    of them in one TCP write (the protocol is a stream of ``< send ... >`` commands, so the server,
+    the rig's or a real socketcand, reads them as if written one by one; one write wakes it once
+    for a node's whole cycle instead of once per frame). Any other bus: frame by frame."""
+    from can.interfaces.socketcand.socketcand import SocketCanDaemonBus, convert_can_message_to_ascii_message
+    tcp_send = getattr(bus, "_tcp_send", None)
+    if isinstance(bus, SocketCanDaemonBus) and callable(tcp_send):
+        def send_together(msgs: list[can.Message]) -> None:
+            tcp_send("".join(convert_can_message_to_ascii_message(m) for m in msgs))
+        return send_together
+
+    def send_each(msgs: list[can.Message]) -> None:
+        for m in msgs:
+            bus.send(m)
+    return send_each
 
 
 def _socketcand(channel: str, host: str, port: int | None, why: str,

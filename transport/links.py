@@ -18,7 +18,7 @@ from typing import Callable
 import can
 
 from transport import udp_codec
-from transport.can_bus import open_can_bus
+from transport.can_bus import frame_batch_sender, open_can_bus
 from transport.impairment import ImpairmentSpec, LinkImpairment
 from transport.impairment_options import LINK_MESSAGES, LINKS
 from transport.can_codec import FrameError, VehicleCanCodec
@@ -172,8 +172,14 @@ class CanLinkEnd(LinkEnd):
     _now_ns = 0
 
     def __init__(self, bus: can.BusABC, codec: VehicleCanCodec, node: str, sent: dict[str, int],
-                 record: Recorder, impairments: Impairments | None = None, repeat: int = 1) -> None:
+                 record: Recorder, impairments: Impairments | None = None, repeat: int = 1,
+                 hold_until_pump: bool = False) -> None:
         self.bus, self.codec, self.node = bus, codec, node
+        # hold_until_pump: the frames sent in a frame period go on the bus together at its pump()
+        # (transport.can_bus.frame_batch_sender), in the order sent; the process loop pumps right
+        # after step(), before it acknowledges the tick
+        self._held: list[can.Message] | None = [] if hold_until_pump else None
+        self._send_together = frame_batch_sender(bus) if hold_until_pump else None
         self.repeat = _check_repeat(repeat)
         self.sends = set(codec.messages_sent_by(node))
         self.impairments = _own(impairments, self.sends)
@@ -194,10 +200,20 @@ class CanLinkEnd(LinkEnd):
         """Open the run's configured bus (a ``runtime.run_config.CanConfig``) and say which it is in the log."""
         bus, desc = open_can_bus(can_cfg.interface, can_cfg.channel, host=can_cfg.host, port=can_cfg.port)
         log.info("CAN: %s", desc)
-        return cls(bus, VehicleCanCodec(), node, sent, record, impairments, repeat)
+        return cls(bus, VehicleCanCodec(), node, sent, record, impairments, repeat, hold_until_pump=True)
 
     def shutdown(self) -> None:
+        self._send_held()
         self.bus.shutdown()
+
+    def pump(self, t_ns: int) -> None:
+        super().pump(t_ns)
+        self._send_held()
+
+    def _send_held(self) -> None:
+        if self._held:
+            held, self._held = self._held, []
+            self._send_together(held)
 
     def send(self, name: str, signals: dict, t_ns: int) -> None:
         """Encode and send one frame of ``name`` (``repeat`` frames, each with the next alive counter)."""
@@ -228,7 +244,10 @@ class CanLinkEnd(LinkEnd):
     def _transmit(self, item: tuple[str, can.Message], t_ns: int) -> None:
         name, msg = item
         msg.timestamp = t_ns / 1e9
-        self.bus.send(msg)
+        if self._held is not None:
+            self._held.append(msg)
+        else:
+            self.bus.send(msg)
         self._sent[name] = self._sent.get(name, 0) + 1
         self._record(f"/can/{name}", t_ns, self.codec.recorded_form(self.codec.decode(msg)))
 

@@ -141,6 +141,9 @@ class VirtualCanServer:
         self._internal_errors = 0
         self._started_mono = 0.0
         self._held: set[BusClient] = set()
+        # members with frames delivered in this pass of the loop: written once at its end, so that
+        # the frames of one read (a sender's whole cycle) go out in one write, not one per frame
+        self._dirty: dict[BusClient, None] = {}
         self._error: BaseException | None = None
         self._wall_offset_value = 0.0
         self._wall_offset_at = -1e9
@@ -410,6 +413,7 @@ class VirtualCanServer:
                             self._internal_errors += 1
                             self._disconnect(client, "internal error")
                 self._run_timers(time.monotonic())
+                self._flush_dirty()
         except BaseException as exc:  # noqa: BLE001 - recorded, logged and re-raised on the thread
             self._error = exc
             log.exception("virtual CAN server loop failed")
@@ -734,6 +738,11 @@ class VirtualCanServer:
             member.outbuf += line
             member.frames_out += 1
             ch.frames_out += 1
+            self._dirty[member] = None
+
+    def _flush_dirty(self) -> None:
+        dirty, self._dirty = self._dirty, {}
+        for member in dirty:
             self._flush(member)
 
     # ------------------------------------------------------------------ output

@@ -120,8 +120,6 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from ecu.actuation import steer_from_yaw_rate, yaw_rate_from_steer
 from ecu.controllers import params_from_dict
@@ -216,26 +214,33 @@ class HocbfSafetyFilter(QpSafetyFilter):
         """
         m = self.n_rows
         k = m - 2
-        P = sp.csc_matrix((np.ones(2), np.array([0, 1]), np.array([0, 1, 2])), shape=(2, 2))
-        rows = np.arange(2, m)
-        indices = np.concatenate(([0], rows, [1], rows))
-        indptr = np.array([0, k + 1, 2 * (k + 1)])
-        A = sp.csc_matrix((np.ones(2 * (k + 1)), indices, indptr), shape=(m, 2))
         self._Ax = np.zeros(2 * (k + 1))
         self._Ax[0] = 1.0
         self._Ax[k + 1] = 1.0
         self._l = np.full(m, -np.inf)
         self._u = np.full(m, np.inf)
+        self._prob = None
+        self._warm_from_nominal = True
+        if self.params.solver != "osqp":
+            return   # OSQP and scipy.sparse cost 0.23 s of the ECU's start-up; the exact solver needs neither
+        import osqp
+        import scipy.sparse as sp
+        P = sp.csc_matrix((np.ones(2), np.array([0, 1]), np.array([0, 1, 2])), shape=(2, 2))
+        rows = np.arange(2, m)
+        indices = np.concatenate(([0], rows, [1], rows))
+        indptr = np.array([0, k + 1, 2 * (k + 1)])
+        A = sp.csc_matrix((np.ones(2 * (k + 1)), indices, indptr), shape=(m, 2))
         l0 = np.full(m, -np.inf)
         u0 = np.full(m, np.inf)
         self._prob = osqp.OSQP()
         p = self.params
         self._prob.setup(P, np.zeros(2), A, l0, u0, verbose=False, polishing=True, warm_starting=True,
                          eps_abs=p.eps_abs, eps_rel=p.eps_rel, max_iter=p.max_iter)
-        self._warm_from_nominal = True
+        self._osqp_solved = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
     def reset(self) -> None:
-        self._prob.warm_start(x=np.zeros(2), y=np.zeros(self.n_rows))
+        if self._prob is not None:
+            self._prob.warm_start(x=np.zeros(2), y=np.zeros(self.n_rows))
         self._warm_from_nominal = True
 
     # --- model pieces -------------------------------------------------------------------------
@@ -378,7 +383,7 @@ class HocbfSafetyFilter(QpSafetyFilter):
         status = int(res.info.status_val)
         debug["qp_status"] = float(status)
         z = np.asarray(res.x, dtype=float)
-        ok = status in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE) \
+        ok = status in self._osqp_solved \
             and z.shape == (2,) and bool(np.all(np.isfinite(z)))
         if ok:
             x = np.clip(z / scale, lo, hi)

@@ -48,7 +48,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import Akima1DInterpolator, CubicSpline, make_lsq_spline
 
 
 @dataclass(frozen=True)
@@ -115,8 +114,10 @@ def _densify(wp: np.ndarray, step_m: float, method: str) -> tuple[np.ndarray, np
     if method == "linear" or len(wp) < 3:  # two points: a straight line whatever the method
         dense = np.column_stack((np.interp(u, chord, wp[:, 0]), np.interp(u, chord, wp[:, 1])))
     elif method == "akima":
+        from scipy.interpolate import Akima1DInterpolator   # here: scipy.interpolate costs 0.35 s of start-up
         dense = Akima1DInterpolator(chord, wp, axis=0, method="makima")(u)
     else:
+        from scipy.interpolate import CubicSpline
         dense = CubicSpline(chord, wp, axis=0, bc_type="natural")(u)
     return dense, u
 
@@ -179,6 +180,7 @@ class ReferencePath:
         k = min(k, len(dense) - 1)
         interior = total_u * np.arange(1, n_seg) / n_seg
         knots = np.concatenate((np.zeros(k + 1), interior, np.full(k + 1, total_u)))
+        from scipy.interpolate import make_lsq_spline
         spline = make_lsq_spline(u, dense, knots, k=k)
         d1 = spline.derivative(1)
         d2 = spline.derivative(2) if k >= 2 else None

@@ -18,6 +18,10 @@ def _timing(sup, sim_s: float, wall_total_s: float, reports: dict) -> dict:
     return {
         "sim_time_s": round(sim_s, 3), "run_wall_time_s": round(sup.wall_s, 3),
         "total_wall_time_s": round(wall_total_s, 3),
+        # from the start of `rig up` (the interpreter's own start-up included) to lockstep tick 0
+        # (real time: frame 0, which the supervisor sets 0.3 s after the start command)
+        "startup_wall_time_s": (round(sup.first_tick_mono - sup.started_mono, 3)
+                                if getattr(sup, "first_tick_mono", None) is not None else None),
         "realtime_factor": round(sim_s / sup.wall_s, 3) if sup.wall_s > 0 else None,
         "deadline_misses": {n: c.get("deadline_misses", 0) for n, c in clocks.items()},
         "slow_process_waits": getattr(sup, "busy_extensions", 0),
