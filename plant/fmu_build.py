@@ -66,9 +66,13 @@ class FmuBuildError(NativeBuildError):
 # --- cache key ----------------------------------------------------------------------------------
 
 def fmi_header_dir() -> Path:
-    import fmpy
+    import importlib.util
 
-    path = Path(fmpy.__file__).resolve().parent / "c-code"
+    # found, not imported: importing fmpy (and casadi, below) cost `rig up` 0.1 s before any work
+    spec = importlib.util.find_spec("fmpy")
+    if spec is None or not spec.submodule_search_locations:
+        raise FmuBuildError("fmpy is not installed: its FMI 2.0 headers are needed to build the FMU")
+    path = Path(list(spec.submodule_search_locations)[0]).resolve() / "c-code"
     if not all((path / h).is_file() for h in _FMI_HEADERS):
         raise FmuBuildError(f"FMI 2.0 headers not found in {path}")
     return path
@@ -77,14 +81,14 @@ def fmi_header_dir() -> Path:
 @functools.lru_cache(maxsize=None)
 def build_key() -> str:
     """sha256 over everything the FMU's bytes depend on."""
-    import casadi
+    from importlib.metadata import version
 
     h = hashlib.sha256(b"vve-rig VehicleSingleTrack FMU\n")
     for name in _KEY_SOURCES:
         h.update(name.encode() + b"\n" + (_HERE / name).read_bytes())
     for name in _FMI_HEADERS:
         h.update(name.encode() + b"\n" + (fmi_header_dir() / name).read_bytes())
-    h.update(f"casadi {casadi.__version__}\n{compiler_version()}\n{' '.join(CFLAGS)}\n".encode())
+    h.update(f"casadi {version('casadi')}\n{compiler_version()}\n{' '.join(CFLAGS)}\n".encode())
     return h.hexdigest()
 
 

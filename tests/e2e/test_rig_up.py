@@ -44,6 +44,8 @@ def test_fars145_with_the_safety_filter_passes(fars145_safe):
     assert s["ego_finished"] is True
     assert s["ecu"]["safety_interventions"] > 0, "the filter should have had to act in FARS 145"
     assert "VERDICT: PASS" in run.stdout
+    # start-up: from the rig up process's own start (interpreter included) to tick 0; a number, not a limit
+    assert isinstance(s["startup_wall_time_s"], float) and 0 < s["startup_wall_time_s"] < 120
 
 
 def test_fars145_without_the_safety_filter_collides(fars145_unsafe):

@@ -75,6 +75,36 @@ def test_lockstep_batches_are_written_tick_by_tick_whatever_order_they_arrive_in
     assert files["in_order"] == [(f"/telemetry/{n}", k * 10_000_000) for k in range(6) for n in names]
 
 
+def test_a_batch_of_several_ticks_merges_as_its_ticks_one_by_one(tmp_path):
+    """A process puts its records once per RECORD_BATCH_FRAMES frames, each tick led by its marker:
+    the file is the one that batches of one tick each make, and a real-time batch (no marker)
+    in the same run is written as it comes."""
+    from runtime.process_loop import RECORD_BATCH_FRAMES
+    names = ("world", "ecu", "plant")
+    ticks = 3 * RECORD_BATCH_FRAMES + 4   # a last, short batch as at the end of a run
+    files = {}
+    for label, size in (("one_tick", 1), ("batched", RECORD_BATCH_FRAMES)):
+        (tmp_path / label).mkdir()
+        rec = McapRecorder(tmp_path / label, lockstep_processes=names)
+        for k0 in range(0, ticks, size):
+            for n in names[::-1]:   # another order than the merge rank
+                rec.add_batch(n, b"".join(_tick_batch(n, k) for k in range(k0, min(k0 + size, ticks))))
+        rec.close()
+        assert rec.batches_merged_early == 0 and rec.records_in == rec.records_written == 3 * ticks
+        assert rec.per_source == {n: ticks for n in names}
+        files[label] = _file_order(tmp_path / label / "run.mcap")
+    assert files["batched"] == files["one_tick"] == [(f"/telemetry/{n}", k * 10_000_000)
+                                                     for k in range(ticks) for n in names]
+
+
+def test_split_ticks_keeps_each_ticks_records_and_an_untagged_head():
+    from runtime.control_plane import decode_records, split_ticks
+    batch = (encode_records([("/a", 1, b"x")]) + encode_records([("/b", 2, b"y"), ("/c", 3, b"z")], tick=7)
+             + encode_records([("/d", 4, b"w")], tick=8))
+    assert split_ticks(list(decode_records(batch))) == [
+        (None, [("/a", 1, b"x")]), (7, [("/b", 2, b"y"), ("/c", 3, b"z")]), (8, [("/d", 4, b"w")])]
+
+
 def test_a_quiet_process_holds_the_merge_back_only_for_its_window(tmp_path):
     rec = McapRecorder(tmp_path, lockstep_processes=("world", "ecu"))
     window = McapRecorder.MERGE_WINDOW_TICKS

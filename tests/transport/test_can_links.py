@@ -1,4 +1,6 @@
 """The CAN link end: out-of-range signals are sent saturated and counted, never a crash."""
+import time
+
 import can
 
 from transport.can_codec import VehicleCanCodec
@@ -29,3 +31,38 @@ def test_non_finite_signal_is_not_sent_and_counted():
         tx.send("WheelSpeeds", {"WheelSpeedFront": float("nan"), "WheelSpeedRear": 1.0}, 0)
         assert tx.unsendable["WheelSpeeds"] == 1 and sent == {}
         assert rx_bus.recv(0.05) is None
+
+
+def test_a_cycles_frames_go_to_the_socketcand_server_in_one_write_and_arrive_in_order():
+    """CanLinkEnd.open's link ends hold a cycle's frames until pump(): through the rig's socketcand
+    server and python-can's own client they arrive all, in the order sent, after the pump and not
+    before, and the server read the cycle as one TCP write (its bytes in one recv)."""
+    from transport.can_bus import frame_batch_sender, open_can_bus
+    from transport.socketcand_server import VirtualCanServer
+    codec = VehicleCanCodec()
+    with VirtualCanServer(identify_peers=False) as server:
+        tx_bus, _ = open_can_bus("socketcand", port=server.port)
+        rx_bus, _ = open_can_bus("socketcand", port=server.port)
+        try:
+            assert frame_batch_sender(tx_bus).__name__ == "send_together"
+            tx = CanLinkEnd(tx_bus, codec, "PLANT", {}, lambda *a: None, hold_until_pump=True)
+            time.sleep(0.3)   # both in raw mode on the server (its hold-off for a new member)
+            reads = []
+            orig_read = server._read
+            server._read = lambda client: (reads.append(client.bytes_in), orig_read(client))
+            names = ["VehicleMotion", "VehiclePosition", "VehicleHeading", "VehicleDynamics", "WheelSpeeds"]
+            for n in names:
+                tx.send(n, {s: 0.0 for s in codec.signal_names(n)}, 0)
+            assert rx_bus.recv(0.2) is None            # held until the cycle ends
+            tx.pump(0)
+            got = []
+            deadline = time.monotonic() + 5
+            while len(got) < len(names) and time.monotonic() < deadline:
+                msg = rx_bus.recv(0.5)
+                if msg is not None:
+                    got.append(msg.arbitration_id)
+            assert got == [codec.frame_id(n) for n in names]
+            assert len(reads) == 1, f"the server read the cycle in {len(reads)} pieces"
+        finally:
+            tx_bus.shutdown()
+            rx_bus.shutdown()
