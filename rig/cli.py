@@ -9,6 +9,7 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
+from runtime.bytecode_cache import use_in_this_process
 from runtime.errors import RigError, ScenarioError
 
 
@@ -500,6 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    use_in_this_process()   # the rig's bytecode cache where PYTHONDONTWRITEBYTECODE turns Python's off
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
     try:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from runtime.bytecode_cache import child_env
 from runtime.child_process import die_with_parent
 from runtime.clock import process_start_monotonic
 from runtime.lockstep_barrier import RESEND_S, UdpBarrierServer, ZenohBarrierServer
@@ -174,7 +175,7 @@ class Supervisor:
 
     def _spawn(self, name: str, module: str, args: list[str]) -> subprocess.Popen:
         logf = open(self.run_dir / "logs" / f"{name}.log", "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = child_env(dict(os.environ, PYTHONUNBUFFERED="1"))
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         launch = list(self.deployment.launch_of(name))   # e.g. ip netns exec HOST, or ssh HOST

@@ -40,10 +40,11 @@ def compiler_version() -> str:
     return out.stdout.strip() + "\n" + machine.stdout.strip()
 
 
-def cache_dir(kind: str) -> Path:
-    """The rig's cache folder for ``kind`` (fmu, vehicle_batch, qp2d, casadi):
-    ``$VVE_RIG_CACHE/<kind>``, else ``~/.cache/vve-rig/<kind>``."""
-    base = os.environ.get(CACHE_ENV)
+def cache_dir(kind: str, env=None) -> Path:
+    """The rig's cache folder for ``kind`` (fmu, vehicle_batch, qp2d, casadi, pycache):
+    ``$VVE_RIG_CACHE/<kind>``, else ``~/.cache/vve-rig/<kind>`` (``env``: another environment than
+    this process's, a child's)."""
+    base = (os.environ if env is None else env).get(CACHE_ENV)
     return (Path(base) if base else Path.home() / ".cache" / "vve-rig") / kind
 
 
