@@ -13,6 +13,7 @@ and nothing in this rig may send traffic anywhere but loopback.
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any, Callable
 
@@ -54,6 +55,16 @@ def frame_batch_sender(bus: can.BusABC) -> Callable[[list[can.Message]], None]:
     return send_each
 
 
+class _PartialReadFilter(logging.Filter):
+    """python-can's socketcand client reads the TCP stream 1024 bytes at a time and logs a warning
+    each time a read ends inside a frame, which it then completes from the next read: a stream's
+    normal state, and at --rate-scale 10 (a cycle's 50 frames in one write) thousands of lines a
+    run. Its other warnings (bad data, discarded input) pass."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Got incomplete message")
+
+
 def _socketcand(channel: str, host: str, port: int | None, why: str,
                 kwargs: dict[str, Any]) -> tuple[can.BusABC, str]:
     if port is None:
@@ -61,6 +72,9 @@ def _socketcand(channel: str, host: str, port: int | None, why: str,
             f"{why}the rig's loopback virtual CAN bus needs its TCP port: start "
             "`python -m transport.socketcand_server --port P` (the supervisor does) and pass port=P")
     kwargs.setdefault("tcp_tune", True)
+    client_log = logging.getLogger("can.interfaces.socketcand.socketcand")
+    if not any(isinstance(f, _PartialReadFilter) for f in client_log.filters):
+        client_log.addFilter(_PartialReadFilter())
     bus = can.Bus(interface="socketcand", channel=channel, host=host, port=port, **kwargs)
     return bus, f"socketcand protocol on {host}:{port}, channel {channel}"
 

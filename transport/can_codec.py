@@ -132,6 +132,7 @@ class VehicleCanCodec:
         if not self._by_name:
             raise ValueError(f"DBC {self._dbc_path} defines no messages")
         self._next_counter: dict[str, int] = dict.fromkeys(self._by_name, 0)
+        self._last_decoded: dict[int, tuple] = {}   # frame id -> (payload key, signals) of the last frame decoded
 
     def _check_layout(self, message: Message) -> _MessageSpec:
         where = f"DBC {self._dbc_path}, message {message.name} (0x{message.frame_id:X})"
@@ -283,6 +284,20 @@ class VehicleCanCodec:
         return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=FRAME_LENGTH,
                            data=data, is_rx=False)
 
+    def next_copy(self, msg: can.Message) -> can.Message:
+        """``msg`` (a frame this codec encoded) again with its message's next alive counter and a
+        fresh CRC: what :meth:`encode` makes of the same signals, without encoding them again
+        (``--rate-scale``'s copies). The layout is the one every message has (``_check_layout``):
+        the counter in the low nibble of byte 1, the CRC in byte 0."""
+        spec = self._by_id[msg.arbitration_id]
+        alive = self._next_counter[spec.name]
+        self._next_counter[spec.name] = (alive + 1) % ALIVE_COUNTER_MODULO
+        data = bytearray(msg.data)
+        data[1] = (data[1] & 0xF0) | alive
+        data[0] = crc8_autosar_frame(spec.frame_id, data[1:])
+        return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=FRAME_LENGTH,
+                           data=data, is_rx=False)
+
     def decode(self, msg: can.Message) -> DecodedFrame:
         """Check and decode a received frame; raise ``FrameError`` saying why a frame is rejected."""
         if msg.is_error_frame:
@@ -306,6 +321,14 @@ class VehicleCanCodec:
         if data[0] != expected:
             raise FrameError(f"{spec.name} (0x{spec.frame_id:03X}): CRC mismatch, expected "
                              f"0x{expected:02X}, got 0x{data[0]:02X} (data {data.hex()})")
+        # the payload but the counter (its layout: _check_layout) as the last frame of this id had,
+        # as --rate-scale's copies do: the same signals, without cantools decoding them again
+        key = (data[1] & 0xF0, data[2:])
+        last = self._last_decoded.get(spec.frame_id)
+        if last is not None and last[0] == key:
+            return DecodedFrame(name=spec.name, frame_id=spec.frame_id, signals=dict(last[1]),
+                                alive_counter=data[1] & 0x0F, crc=data[0], timestamp=float(msg.timestamp),
+                                data=data)
         try:
             decoded = spec.message.decode_simple(data, decode_choices=False, scaling=True)
         except (DecodeError, ValueError) as exc:
@@ -313,6 +336,7 @@ class VehicleCanCodec:
                              f"{data.hex()}: {exc}") from exc
         crc = decoded.pop(CRC_SIGNAL)
         alive = decoded.pop(ALIVE_COUNTER_SIGNAL)
+        self._last_decoded[spec.frame_id] = (key, dict(decoded))
         return DecodedFrame(name=spec.name, frame_id=spec.frame_id, signals=decoded,
                             alive_counter=int(alive), crc=int(crc), timestamp=float(msg.timestamp),
                             data=data)

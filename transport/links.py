@@ -219,10 +219,20 @@ class CanLinkEnd(LinkEnd):
         """Encode and send one frame of ``name`` (``repeat`` frames, each with the next alive counter)."""
         if name not in self.sends:
             raise ValueError(f"{self.node} does not send {name}; it sends {sorted(self.sends)}")
-        for _ in range(self.repeat):
-            self._send_one(name, signals, t_ns)
+        saturated = self.saturated[name]
+        msg = self._send_one(name, signals, t_ns)
+        saturated = self.saturated[name] > saturated
+        for _ in range(self.repeat - 1):
+            if msg is None:   # not sendable: each copy is counted as not sent
+                self._send_one(name, signals, t_ns)
+                continue
+            # a copy: the same signals with the next counter, without encoding them again
+            msg = self.codec.next_copy(msg)
+            self.saturated[name] += saturated
+            self._submit(MESSAGE_LINK[name], (name, msg), t_ns)
 
-    def _send_one(self, name: str, signals: dict, t_ns: int) -> None:
+    def _send_one(self, name: str, signals: dict, t_ns: int) -> can.Message | None:
+        """Encode and send one frame; the frame sent, or None if it could not be."""
         try:
             msg = self.codec.encode(name, signals)
         except ValueError as exc:
@@ -235,11 +245,12 @@ class CanLinkEnd(LinkEnd):
                 self.unsendable[name] += 1
                 if self.unsendable[name] <= 3:
                     log.error("%s not sent: %s", name, exc2)
-                return
+                return None
             self.saturated[name] += 1
             if self.saturated[name] <= 3:
                 log.warning("%s sent saturated to its DBC range: %s", name, exc)
         self._submit(MESSAGE_LINK[name], (name, msg), t_ns)
+        return msg
 
     def _transmit(self, item: tuple[str, can.Message], t_ns: int) -> None:
         name, msg = item

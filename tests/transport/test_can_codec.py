@@ -298,6 +298,40 @@ def test_round_trip_random(codec, db, case):
     check_round_trip(codec, db, name, values, counter)
 
 
+@settings(max_examples=200, deadline=None)
+@given(message_and_values(), st.integers(1, 40))
+def test_next_copy_is_what_encode_makes_of_the_same_signals(case, copies):
+    """--rate-scale's copies: the frame with the next counter and a fresh CRC, byte for byte what a
+    second codec encoding the same signals again gives, and the counters go on from either."""
+    name, values, _ = case
+    by_copy, by_encode = VehicleCanCodec(), VehicleCanCodec()
+    msg = by_copy.encode(name, values)
+    frames = [bytes(msg.data)]
+    for _ in range(copies):
+        msg = by_copy.next_copy(msg)
+        frames.append(bytes(msg.data))
+    assert frames == [bytes(by_encode.encode(name, values).data) for _ in range(copies + 1)]
+    assert by_copy.encode(name, values).data == by_encode.encode(name, values).data
+    assert by_copy.decode(msg).signals == by_copy.decode(by_copy.encode(name, values, counter=0)).signals
+
+
+def test_a_copy_decoded_from_the_last_frames_signals_is_still_checked():
+    codec = VehicleCanCodec()
+    first = codec.encode("VehiclePosition", {"PosX": 1.0, "PosY": 2.0})
+    assert codec.decode(first).signals == {"PosX": 1.0, "PosY": 2.0}
+    copy = codec.next_copy(first)
+    d = codec.decode(copy)
+    assert (d.signals, d.alive_counter, d.crc) == ({"PosX": 1.0, "PosY": 2.0}, 1, copy.data[0])
+    d.signals["PosX"] = 99.0   # a caller's change does not reach the next decode
+    assert codec.decode(codec.next_copy(copy)).signals == {"PosX": 1.0, "PosY": 2.0}
+    bad = bytearray(copy.data)
+    bad[0] ^= 0xFF
+    with pytest.raises(FrameError, match="CRC mismatch"):
+        codec.decode(can.Message(arbitration_id=copy.arbitration_id, data=bad, is_extended_id=False))
+    other = codec.encode("VehiclePosition", {"PosX": -3.0, "PosY": 2.0})
+    assert codec.decode(other).signals == {"PosX": -3.0, "PosY": 2.0}
+
+
 def test_alive_counter_increments_modulo_16_per_message():
     codec = VehicleCanCodec()
     steer = {"SteerAngleCmd": 0.1, "CmdValid": 1, "SafetyFilterActive": 0}

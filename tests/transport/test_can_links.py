@@ -66,3 +66,32 @@ def test_a_cycles_frames_go_to_the_socketcand_server_in_one_write_and_arrive_in_
         finally:
             tx_bus.shutdown()
             rx_bus.shutdown()
+
+
+def test_a_batch_longer_than_the_clients_read_arrives_whole_and_quietly(caplog):
+    """python-can's client reads 1024 bytes at a time: a 50-frame cycle (--rate-scale 10) ends reads
+    inside frames, which it completes from the next read. Every frame arrives, and the client's
+    warning about each such read (thousands a run) is filtered out."""
+    import logging
+    from transport.can_bus import open_can_bus
+    from transport.socketcand_server import VirtualCanServer
+    codec = VehicleCanCodec()
+    with VirtualCanServer(identify_peers=False) as server:
+        tx_bus, _ = open_can_bus("socketcand", port=server.port)
+        rx_bus, _ = open_can_bus("socketcand", port=server.port)
+        try:
+            tx = CanLinkEnd(tx_bus, codec, "PLANT", {}, lambda *a: None, repeat=10, hold_until_pump=True)
+            time.sleep(0.3)
+            with caplog.at_level(logging.DEBUG, logger="can.interfaces.socketcand.socketcand"):
+                for n in ["VehicleMotion", "VehiclePosition", "VehicleHeading", "VehicleDynamics", "WheelSpeeds"]:
+                    tx.send(n, {s: 0.5 for s in codec.signal_names(n)}, 0)
+                tx.pump(0)
+                got = 0
+                deadline = time.monotonic() + 5
+                while got < 50 and time.monotonic() < deadline:
+                    got += rx_bus.recv(0.5) is not None
+            assert got == 50
+            assert not [r for r in caplog.records if "incomplete" in r.getMessage()]
+        finally:
+            tx_bus.shutdown()
+            rx_bus.shutdown()

@@ -39,3 +39,21 @@ def test_bit_bounds_bracket_the_exact_count(dlc):
         for can_id in (0x000, 0x101, 0x7FF):
             assert lo <= can_frame_bit_count(can_id, data) <= hi
     assert can_frame_bit_bounds(8) == (111, 135)
+
+
+def test_the_records_of_copies_are_what_decoding_each_frame_gives():
+    """The codec decodes a copy (the payload of the last frame of its id but the counter) from that
+    frame's signals: each record must be what a fresh codec decoding the copy itself gives."""
+    codec = VehicleCanCodec()
+    with can.Bus(interface="virtual", channel="rec_copies") as tx_bus:
+        records = []
+        tx = CanLinkEnd(tx_bus, VehicleCanCodec(), "PLANT", {}, lambda *r: records.append(r), repeat=5)
+        for k in range(3):
+            tx.send("VehiclePosition", {"PosX": 1.5 * k, "PosY": -2.0}, k * 10_000_000)
+            tx.send("WheelSpeeds", {"WheelSpeedFront": 3.0, "WheelSpeedRear": 3.0 + k}, k * 10_000_000)
+        assert len(records) == 30
+        for topic, _t, form in records:
+            msg = can.Message(arbitration_id=form["frame_id"], data=bytes.fromhex(form["data_hex"]),
+                              is_extended_id=False)
+            assert form == codec.recorded_form(codec.decode(msg)), topic
+        assert [f["alive_counter"] for t, _, f in records if t == "/can/WheelSpeeds"] == list(range(15))
