@@ -86,15 +86,17 @@ def test_pass_through_returns_the_nominal_command_itself():
 
 
 def test_registry_imports_lazily():
-    # in a fresh interpreter: the lateral controller does not pull in the QP filter (and OSQP)
+    # in a fresh interpreter: the lateral controller does not pull in the QP filter, and the filter
+    # pulls in OSQP (and scipy.sparse, 0.23 s of the ECU's start-up) only with solver = "osqp"
     import subprocess
     import sys
-    code = ("import sys; from ecu.controllers import controller_class; "
+    code = ("import sys; from ecu.controllers import controller_class, make_controller; "
             "controller_class('lateral', 'pure_pursuit'); a = 'ecu.controllers.hocbf_filter' in sys.modules; "
-            "controller_class('safety', 'hocbf_qp'); b = 'ecu.controllers.hocbf_filter' in sys.modules; "
-            "print(a, b, 'osqp' in sys.modules)")
+            "make_controller('safety', 'hocbf_qp'); b = 'ecu.controllers.hocbf_filter' in sys.modules; "
+            "c = 'osqp' in sys.modules; "
+            "make_controller('safety', 'hocbf_qp', {'solver': 'osqp'}); print(a, b, c, 'osqp' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["False", "True", "True"]
+    assert out.stdout.split() == ["False", "True", "False", "True"]
 
 
 def test_decision_slot_defaults_to_following_the_route():
