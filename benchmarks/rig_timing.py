@@ -123,6 +123,7 @@ def main() -> int:
     outside: dict[tuple, list[float]] = {v: [] for v in variants}
     startup: dict[tuple, list[float]] = {v: [] for v in variants}
     step_us: dict[tuple, list[dict]] = {v: [] for v in variants}
+    run_cpu: dict[tuple, list[dict]] = {v: [] for v in variants}
     if args.lockstep_runs:
         print(f"lockstep runs of {args.scenario}, {load()}", flush=True)
     for i in range(args.lockstep_runs):
@@ -135,6 +136,8 @@ def main() -> int:
             if s["first_tick_seen_s"] is not None:
                 startup[v].append(s["first_tick_seen_s"])
             step_us[v].append({p: c.get("step_cpu_time_us") for p, c in s["clocks"].items()})
+            if s.get("run_cpu_per_frame_ms"):
+                run_cpu[v].append(s["run_cpu_per_frame_ms"])
             own = s.get("startup_wall_time_s")
             print(f"lockstep run {i} ({tree}, {b} barrier): verdict {s['verdict']}, simulated {s['sim_time_s']:.2f} s "
                   f"in {s['run_wall_time_s']:.2f} s, real-time factor {s['realtime_factor']:.2f}; start-up "
@@ -161,6 +164,15 @@ def main() -> int:
               + f"; {total_ms:.2f} ms in all: a one-core limit of {limit:.1f}x real time (two cores, the "
               f"processes side by side: {10.0 / (max(per.values()) / 1000):.1f}x); the lockstep run reaches "
               f"{statistics.median(rtf[v]) / limit:.2f} of the one-core limit")
+    for v in variants:
+        if run_cpu[v]:
+            per = {p: statistics.median(r.get(p, 0.0) for r in run_cpu[v]) for p in run_cpu[v][0]}
+            total = sum(per.values())
+            print(f"{v[0]}, {v[1]} barrier: CPU per 10 ms frame in the run phase, every process and all its threads "
+                  f"(summary run_cpu_per_frame_ms, medians): " + ", ".join(f"{p} {x:.2f} ms" for p, x in
+                                                                         sorted(per.items(), key=lambda i: -i[1]))
+                  + f"; {total:.2f} ms in all: {os.cpu_count()} cores allow at most "
+                  f"{10.0 * (os.cpu_count() or 1) / total:.1f}x real time")
     if len(barriers) == 2:
         for tree in trees:
             a, z = (tree, barriers[0]), (tree, barriers[1])

@@ -116,6 +116,7 @@ class Supervisor:
         self.opts = opts
         self.started_mono = process_start_monotonic()   # `rig up` itself, interpreter included
         self.first_tick_mono: float | None = None        # lockstep tick 0 sent; real time: frame 0's instant
+        self.run_cpu_s: dict[str, float] = {}            # CPU time each process spent in the run phase
         # Everything is checked before the run folder is made: a run that cannot start leaves nothing.
         self.scenario: Scenario = load_scenario(opts.scenario)
         if opts.lateral:
@@ -289,6 +290,17 @@ class Supervisor:
             return f[0], int(f[11]) + int(f[12]), int(g[11]) + int(g[12])
         except (OSError, IndexError, KeyError, ValueError):
             return None
+
+    def _cpu_s(self) -> dict[str, float]:
+        """CPU time (user + system, all threads) of each process and of the supervisor, from /proc."""
+        out = {}
+        for name, p in [*self.procs.items(), ("supervisor", None)]:
+            try:
+                g = Path(f"/proc/{'self' if p is None else p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                out[name] = (int(g[11]) + int(g[12])) / os.sysconf("SC_CLK_TCK")
+            except (OSError, IndexError, ValueError):
+                pass
+        return out
 
     def _busy(self, names, silent_since: float | dict[str, float]) -> set[str]:
         """Those of ``names`` whose main thread is running or waiting for a CPU (state R or D), or
@@ -607,14 +619,19 @@ class Supervisor:
                       f"{safety_words(cfg.safety, self.scenario.ecu.safety)}")
             self._wait_healthy([p.name for p in self.processes])
             max_frames = int(round(self.scenario.end.duration_s / DT_S))
-            if cfg.time_mode == "lockstep":
-                t_run = time.monotonic()
-                try:
-                    self._run_lockstep(max_frames)
-                finally:  # also after an interrupt: the wall time the frames run took
-                    self.wall_s = time.monotonic() - t_run
-            else:
-                self._run_realtime(max_frames)
+            cpu0 = self._cpu_s()
+            try:
+                if cfg.time_mode == "lockstep":
+                    t_run = time.monotonic()
+                    try:
+                        self._run_lockstep(max_frames)
+                    finally:  # also after an interrupt: the wall time the frames run took
+                        self.wall_s = time.monotonic() - t_run
+                else:
+                    self._run_realtime(max_frames)
+            finally:   # what the run phase cost each process (the kernel's 10 ms ticks of CPU time)
+                cpu1 = self._cpu_s()
+                self.run_cpu_s = {n: cpu1[n] - cpu0[n] for n in cpu1 if n in cpu0}
             self._progress(self.frames_run * DT_S, final=True)
         except (RigError, ValueError, OSError) as exc:
             self.error = str(exc)

@@ -81,21 +81,26 @@ def tyre_model_missing(name: str) -> str | None:
 _TABLE = re.compile(r"^\s*\[([^\[\]]+)\]\s*(#.*)?$")
 
 
-def scenario_variant(name: str, out_dir: Path, safety: str | None = None, tyre_wheel_model: str | None = None) -> Path:
-    """A copy of ``scenarios/NAME.toml`` in ``out_dir`` with ``[ecu] safety = SAFETY`` and ``[plant]
-    tyre_wheel_model = MODEL``. The file's ``[ecu.params.safety]`` table is left out with a new safety
+def scenario_variant(name: str, out_dir: Path, safety: str | None = None, tyre_wheel_model: str | None = None,
+                     decision_policy: str | None = None) -> Path:
+    """A copy of ``scenarios/NAME.toml`` in ``out_dir`` with ``[ecu] safety = SAFETY``, ``[plant]
+    tyre_wheel_model = MODEL`` and ``[ecu.params.decision] policy = POLICY`` (a shipped agent in
+    ``ecu/policies/``; the file must name one). The file's ``[ecu.params.safety]`` table is left out with a new safety
     controller: its keys are the shipped controller's parameters (e.g. hocbf_qp's weight_lat_accel),
     which another controller does not take. Every other line is kept. The copy is loaded back and
     checked; ``RigError`` if it does not say what was asked."""
     from runtime.scenario import load_scenario, scenario_path
     src = scenario_path(name)
-    lines, table, skip, plant_done = [], None, False, False
+    lines, table, skip, plant_done, policy_done = [], None, False, False, False
     for line in src.read_text(encoding="utf-8").splitlines():
         m = _TABLE.match(line)
         if m:
             if table == "plant" and tyre_wheel_model and not plant_done:
                 lines.append(f'tyre_wheel_model = "{tyre_wheel_model}"')
                 plant_done = True
+            if table == "ecu.params.decision" and decision_policy and not policy_done:
+                lines.append(f'policy = "{decision_policy}"   # rig reproduce: was the slot\'s default')
+                policy_done = True
             table = m.group(1).strip()
             skip = safety is not None and table == "ecu.params.safety"
             if skip:
@@ -105,6 +110,9 @@ def scenario_variant(name: str, out_dir: Path, safety: str | None = None, tyre_w
             continue
         if safety is not None and table == "ecu" and re.match(r"^\s*safety\s*=", line):
             line = f'safety = "{safety}"   # rig reproduce: was {line.split("=", 1)[1].strip()}'
+        if decision_policy and table == "ecu.params.decision" and re.match(r"^\s*policy\s*=", line):
+            line = f'policy = "{decision_policy}"   # rig reproduce: was {line.split("=", 1)[1].strip()}'
+            policy_done = True
         if tyre_wheel_model and table == "plant" and re.match(r"^\s*tyre_wheel_model\s*=", line):
             line = f'tyre_wheel_model = "{tyre_wheel_model}"'
             plant_done = True
@@ -114,17 +122,26 @@ def scenario_variant(name: str, out_dir: Path, safety: str | None = None, tyre_w
             lines.append(f'tyre_wheel_model = "{tyre_wheel_model}"')
         else:
             lines += ["", "[plant]", f'tyre_wheel_model = "{tyre_wheel_model}"']
+    if decision_policy and not policy_done:
+        if table == "ecu.params.decision":
+            lines.append(f'policy = "{decision_policy}"   # rig reproduce: was the slot\'s default')
+        else:
+            lines += ["", "[ecu.params.decision]", f'policy = "{decision_policy}"']
     changed = ([f"[ecu] safety = {safety!r}"] if safety else []) + \
-        ([f"[plant] tyre_wheel_model = {tyre_wheel_model!r}"] if tyre_wheel_model else [])
+        ([f"[plant] tyre_wheel_model = {tyre_wheel_model!r}"] if tyre_wheel_model else []) + \
+        ([f"[ecu.params.decision] policy = {decision_policy!r}"] if decision_policy else [])
     head = f"# Written by rig reproduce from scenarios/{src.name}: " + ", ".join(changed)
-    parts = [src.stem] + ([safety] if safety else []) + ([f"tyre_{tyre_wheel_model}"] if tyre_wheel_model else [])
+    parts = [src.stem] + ([safety] if safety else []) + ([f"tyre_{tyre_wheel_model}"] if tyre_wheel_model else []) \
+        + ([f"policy_{decision_policy}"] if decision_policy else [])
     out = Path(out_dir) / ("__".join(parts) + ".toml")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(head + "\n" + "\n".join(lines) + "\n", encoding="utf-8")
     sc = load_scenario(str(out))
-    if (safety and sc.ecu.safety != safety) or (tyre_wheel_model and sc.plant.tyre_wheel_model != tyre_wheel_model):
+    if (safety and sc.ecu.safety != safety) or (tyre_wheel_model and sc.plant.tyre_wheel_model != tyre_wheel_model) \
+            or (decision_policy and (sc.ecu.params.get("decision") or {}).get("policy") != decision_policy):
         raise RigError(f"{out}: the copy of {src} does not say [ecu] safety = {safety!r} / "
-                       f"[plant] tyre_wheel_model = {tyre_wheel_model!r}")
+                       f"[plant] tyre_wheel_model = {tyre_wheel_model!r} / [ecu.params.decision] policy = "
+                       f"{decision_policy!r}")
     return out
 
 
@@ -138,6 +155,7 @@ class UpRun:
     args: tuple[str, ...] = ()
     safety: str | None = None            # run a copy of the file with this [ecu] safety
     tyre_wheel_model: str | None = None  # ... and this [plant] tyre_wheel_model
+    decision_policy: str | None = None   # ... and this shipped agent in [ecu.params.decision] policy
     realtime: bool = False
     needs_trace: bool = False            # args hold the car drive (VVE replay)
     precondition: Callable[[], str | None] | None = None   # why the scenario cannot stand for the figure
@@ -158,14 +176,16 @@ class UpRun:
 
     def up_args(self, out: Path) -> list[str]:
         scenario = self.scenario
-        if self.safety or self.tyre_wheel_model:
-            scenario = str(scenario_variant(self.scenario, out / "scenarios", self.safety, self.tyre_wheel_model))
+        if self.safety or self.tyre_wheel_model or self.decision_policy:
+            scenario = str(scenario_variant(self.scenario, out / "scenarios", self.safety, self.tyre_wheel_model,
+                                            self.decision_policy))
         args = [a if a != "{car_drive}" else str(car_drive()) for a in self.args]
         return ["--scenario", scenario, "--quiet", *args, *(["--realtime"] if self.realtime else [])]
 
     def describe(self) -> str:
         what = [self.scenario] + ([f"safety {self.safety}"] if self.safety else []) + \
-               ([f"tyres {self.tyre_wheel_model}"] if self.tyre_wheel_model else [])
+               ([f"tyres {self.tyre_wheel_model}"] if self.tyre_wheel_model else []) + \
+               ([f"agent {self.decision_policy}"] if self.decision_policy else [])
         args = [a if a != "{car_drive}" else "TRACE" for a in self.args]
         return f"rig up {', '.join(what)}" + (f" {' '.join(args)}" if args else "") + \
                (" --realtime" if self.realtime else " (lockstep)")

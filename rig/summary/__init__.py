@@ -25,6 +25,10 @@ def _timing(sup, sim_s: float, wall_total_s: float, reports: dict) -> dict:
         "realtime_factor": round(sim_s / sup.wall_s, 3) if sup.wall_s > 0 else None,
         "deadline_misses": {n: c.get("deadline_misses", 0) for n, c in clocks.items()},
         "slow_process_waits": getattr(sup, "busy_extensions", 0),
+        # CPU time per frame in the run phase, every process (all threads) and the supervisor: where
+        # the machine's cores go, against the frames' own work in clocks.*.step_cpu_time_us
+        "run_cpu_per_frame_ms": ({n: round(1e3 * c / sup.frames_run, 3) for n, c in sup.run_cpu_s.items()}
+                                 if getattr(sup, "run_cpu_s", None) and sup.frames_run else None),
         "clocks": clocks,
     }
 

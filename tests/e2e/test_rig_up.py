@@ -46,6 +46,9 @@ def test_fars145_with_the_safety_filter_passes(fars145_safe):
     assert "VERDICT: PASS" in run.stdout
     # start-up: from the rig up process's own start (interpreter included) to tick 0; a number, not a limit
     assert isinstance(s["startup_wall_time_s"], float) and 0 < s["startup_wall_time_s"] < 120
+    # the run phase's CPU per frame, every process and the supervisor, all threads (from /proc)
+    assert set(s["run_cpu_per_frame_ms"]) >= {"supervisor", "recorder", "plant", "ecu", "world"}   # + canbus without vcan0
+    assert all(v >= 0 for v in s["run_cpu_per_frame_ms"].values()) and s["run_cpu_per_frame_ms"]["ecu"] > 0
 
 
 def test_fars145_without_the_safety_filter_collides(fars145_unsafe):

@@ -140,6 +140,17 @@ def test_a_scenario_copy_carries_the_report_controller_and_drops_the_shipped_par
     assert doc["actors"] == tomllib.loads((SCENARIO_DIR / "fig4_16_static_obstacle.toml").read_text())["actors"]
 
 
+def test_a_scenario_copy_names_the_agent_whether_or_not_the_file_named_one(tmp_path):
+    from runtime.scenario import SCENARIO_DIR
+    for name in ("highway2", "highway3_report"):   # policy = "lane2" / no policy key (the slot's default)
+        path = scenario_variant(name, tmp_path, decision_policy="lane2_report")
+        doc = tomllib.loads(path.read_text())
+        orig = tomllib.loads((SCENARIO_DIR / f"{name}.toml").read_text())
+        assert doc["ecu"]["params"]["decision"] == {**orig["ecu"]["params"]["decision"], "policy": "lane2_report"}
+        assert doc["ecu"]["params"]["safety"] == orig["ecu"]["params"]["safety"]   # no new safety controller
+        assert {k: v for k, v in doc.items() if k != "ecu"} == {k: v for k, v in orig.items() if k != "ecu"}
+
+
 # ------------------------------------------------------------------------------- the command
 
 def test_an_unknown_figure_is_refused_naming_the_known_ones(tmp_path, rig):
