@@ -136,19 +136,34 @@ def find_socket_owner(local: tuple[str, int], remote: tuple[str, int]) -> tuple[
         except OSError:
             continue
     for pid in same_uid + other_uid:
-        try:
-            entries = os.scandir(f"/proc/{pid}/fd")
-        except OSError:
-            continue
-        with entries:
-            for entry in entries:
-                try:
-                    if os.readlink(entry.path) == target:
-                        return pid, uid, f"/proc/net/tcp and /proc/{pid}/fd (socket inode {inode}){where}"
-                except OSError:
-                    continue
+        if _holds(pid, target):
+            # a process that forks (a subprocess it starts, between fork and exec) shares the
+            # socket with its child, which _pids() lists first: the owner is the eldest holder
+            # (an ECU running `gcc --version` was once named a stranger for its child)
+            for _ in range(_MAX_ANCESTRY):
+                parent = _parent_of(pid)
+                if parent is None or parent <= 1 or not _holds(parent, target):
+                    break
+                pid = parent
+            return pid, uid, f"/proc/net/tcp and /proc/{pid}/fd (socket inode {inode}){where}"
     return None, uid, (f"socket inode {inode} (uid {uid}){where} is held by no process this server may "
                        "look into")
+
+
+def _holds(pid: int, target: str) -> bool:
+    """Whether process ``pid`` has a file descriptor on ``target`` (``socket:[INODE]``)."""
+    try:
+        entries = os.scandir(f"/proc/{pid}/fd")
+    except OSError:
+        return False
+    with entries:
+        for entry in entries:
+            try:
+                if os.readlink(entry.path) == target:
+                    return True
+            except OSError:
+                continue
+    return False
 
 
 def _argv_module(argv: list[str]) -> str | None:

@@ -75,7 +75,10 @@ def test_a_dead_or_stopped_process_ends_the_run_as_a_rig_error(tmp_path, rig, mo
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_a_killed_recorder_leaves_a_recording_that_a_stream_reader_recovers(tmp_path, rig, mode):
     out = tmp_path / f"recorder_killed_{mode}"
-    p = rig.start(out, "--scenario", "fars145", *(["--realtime"] if mode == "realtime" else []))
+    # lockstep: a run of 31 s simulated, so that it still runs when the recording has grown (fars145's
+    # 12.9 s took 2 s of wall time at 6x and once ended first, in CI)
+    scenario = "fars145" if mode == "realtime" else "highway2"
+    p = rig.start(out, "--scenario", scenario, *(["--realtime"] if mode == "realtime" else []))
     rig.wait_running(p, out)
     deadline = time.monotonic() + 120
     while (records_written(out) or 0) < 2000:   # a few chunks on the disk, counted

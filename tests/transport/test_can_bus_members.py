@@ -519,3 +519,35 @@ def test_the_periodic_report_is_always_whole_json(bus):
     assert not failures and reads > 10, (failures[:3], reads)
     report = bus.stop()
     assert report["totals"]["clients"] == 5
+
+
+def test_the_owner_of_a_socket_is_the_process_not_its_fork():
+    """A process that starts a subprocess shares its sockets with the child between fork and exec
+    (an ECU running `gcc --version` while the bus server looked it up, found in CI): the owner is
+    the eldest holder, not the newest pid."""
+    from transport.can_bus_peers import find_socket_owner
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(1)
+        code = textwrap.dedent(f"""
+            import os, socket, sys, time
+            s = socket.create_connection(("127.0.0.1", {listener.getsockname()[1]}))
+            child = os.fork()
+            if child == 0:
+                time.sleep(30)   # holds the socket, as a fork before its exec does
+                os._exit(0)
+            print(os.getpid(), child, s.getsockname()[1], flush=True)
+            sys.stdin.read()
+            os.kill(child, 9)
+        """)
+        p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        try:
+            conn, peer = listener.accept()
+            with conn:
+                parent_pid, child_pid, port = map(int, p.stdout.readline().split())
+                assert peer[1] == port
+                pid, _uid, how = find_socket_owner(peer, conn.getsockname())
+                assert pid == parent_pid != child_pid, how
+        finally:
+            p.stdin.close()
+            p.wait(timeout=10)
