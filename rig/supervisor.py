@@ -85,6 +85,17 @@ class UpOptions:
     options: dict = field(default_factory=dict)
 
 
+def _stat_fields(path: str) -> list[str]:
+    """The fields of a /proc stat file after the command name (state first)."""
+    return Path(path).read_text().rsplit(")", 1)[1].split()
+
+
+def _cpu_ticks(path: str) -> int:
+    """User + system CPU time in clock ticks from a /proc stat file (a process's: all its threads)."""
+    f = _stat_fields(path)
+    return int(f[11]) + int(f[12])
+
+
 def free_port(kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1") -> int:
     """A port free on ``host`` now (an address of this machine; for another host's, a number that
     is free here, which a bind there confirms or refuses with a clear message)."""
@@ -285,19 +296,17 @@ class Supervisor:
         whole process (all its threads: Zenoh's and the transports' too), from /proc."""
         try:
             pid = self.procs[name].pid
-            f = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            g = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            return f[0], int(f[11]) + int(f[12]), int(g[11]) + int(g[12])
+            f = _stat_fields(f"/proc/{pid}/task/{pid}/stat")
+            return f[0], int(f[11]) + int(f[12]), _cpu_ticks(f"/proc/{pid}/stat")
         except (OSError, IndexError, KeyError, ValueError):
             return None
 
     def _cpu_s(self) -> dict[str, float]:
         """CPU time (user + system, all threads) of each process and of the supervisor, from /proc."""
-        out = {}
+        out, tck = {}, os.sysconf("SC_CLK_TCK")
         for name, p in [*self.procs.items(), ("supervisor", None)]:
             try:
-                g = Path(f"/proc/{'self' if p is None else p.pid}/stat").read_text().rsplit(")", 1)[1].split()
-                out[name] = (int(g[11]) + int(g[12])) / os.sysconf("SC_CLK_TCK")
+                out[name] = _cpu_ticks(f"/proc/{'self' if p is None else p.pid}/stat") / tck
             except (OSError, IndexError, ValueError):
                 pass
         return out

@@ -97,6 +97,13 @@ class _MessageSpec:
     limits: dict[str, tuple[float, float]]
 
 
+def _sealed(spec: _MessageSpec, data: bytearray) -> can.Message:
+    """The frame of ``data`` (CRC byte still to fill) with its CRC, as it goes on the bus."""
+    data[0] = crc8_autosar_frame(spec.frame_id, data[1:])
+    return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=FRAME_LENGTH,
+                       data=data, is_rx=False)
+
+
 class VehicleCanCodec:
     """Codec for the vehicle CAN messages of one DBC (by default the packaged ``vehicle.dbc``).
 
@@ -280,9 +287,7 @@ class VehicleCanCodec:
             data = bytearray(spec.message.encode(values, scaling=True, padding=False, strict=True))
         except (EncodeError, ValueError, TypeError, OverflowError) as exc:
             raise ValueError(f"{spec.name}: cannot encode: {exc}") from exc
-        data[0] = crc8_autosar_frame(spec.frame_id, data[1:])
-        return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=FRAME_LENGTH,
-                           data=data, is_rx=False)
+        return _sealed(spec, data)
 
     def next_copy(self, msg: can.Message) -> can.Message:
         """``msg`` (a frame this codec encoded) again with its message's next alive counter and a
@@ -294,9 +299,7 @@ class VehicleCanCodec:
         self._next_counter[spec.name] = (alive + 1) % ALIVE_COUNTER_MODULO
         data = bytearray(msg.data)
         data[1] = (data[1] & 0xF0) | alive
-        data[0] = crc8_autosar_frame(spec.frame_id, data[1:])
-        return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=FRAME_LENGTH,
-                           data=data, is_rx=False)
+        return _sealed(spec, data)
 
     def decode(self, msg: can.Message) -> DecodedFrame:
         """Check and decode a received frame; raise ``FrameError`` saying why a frame is rejected."""
