@@ -1,7 +1,9 @@
 """The rig's processes (STYLE 2, like openpilot's process_config): name, module, role.
 
-The supervisor starts them in this order as ``python -m <module> --config <run>/config.json``
-(each module's ``main()``), and stops them in the reverse order.
+The supervisor starts them in this order, each as ``python -m <module> --config <run>/config.json``
+would run it (its module's ``main()``: on one host forked from the supervisor, which has imported
+the modules, ``runtime.fork_start``; exec'd where a deployment launches it), and stops them in the
+reverse order.
 """
 from __future__ import annotations
 

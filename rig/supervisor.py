@@ -27,6 +27,7 @@ from pathlib import Path
 from runtime.bytecode_cache import child_env
 from runtime.child_process import die_with_parent
 from runtime.clock import process_start_monotonic
+from runtime.fork_start import ForkedProcess, StartGate, fork_refusal, preload
 from runtime.lockstep_barrier import RESEND_S, UdpBarrierServer, ZenohBarrierServer
 from runtime.output_dir import check_output_dir, make_output_dir
 from rig.deployment import Deployment, load_deployment
@@ -157,7 +158,11 @@ class Supervisor:
         self.run_dir = new_run_dir(self.scenario.name, opts.out, opts.replace)
         self.processes = processes_for(self.vve["mode"] if self.vve else None)
         self.lockstep_names = tuple(p.name for p in self.processes if p.lockstep)
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, subprocess.Popen | ForkedProcess] = {}
+        self.started_by: dict[str, str] = {}   # name -> "fork" or "exec" (runtime.fork_start)
+        self._modules: dict[str, str] = {}
+        self.fork_refused: str | None = None   # why the processes were exec'd instead, if they were
+        self._gate: StartGate | None = None    # forked processes wait here until the router is open
         self.cp: ControlPlane | None = None
         self.reports: dict[str, dict] = {}
         self.health: dict[str, dict] = {}
@@ -185,18 +190,47 @@ class Supervisor:
     def _say(self, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
-    def _spawn(self, name: str, module: str, args: list[str]) -> subprocess.Popen:
+    def _spawn(self, name: str, module: str, args: list[str]) -> subprocess.Popen | ForkedProcess:
         logf = open(self.run_dir / "logs" / f"{name}.log", "wb")
         env = child_env(dict(os.environ, PYTHONUNBUFFERED="1"))
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         launch = list(self.deployment.launch_of(name))   # e.g. ip netns exec HOST, or ssh HOST
-        p = subprocess.Popen([*launch, sys.executable, "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-                             preexec_fn=die_with_parent)
+        refusal = self.fork_refused or (f"launched with {launch[0]}" if launch else fork_refusal())
+        if refusal is None:
+            inherited = [self.barrier.sock.fileno()] if isinstance(self.barrier, UdpBarrierServer) else []
+            p = ForkedProcess(module, args, logf.fileno(), env, self._gate, close_fds=inherited, title=f"rig-{name}")
+        else:
+            if self.fork_refused is None and name != "canbus":
+                self.fork_refused = refusal
+            p = subprocess.Popen([*launch, sys.executable, "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, env=env, start_new_session=True,
+                                 preexec_fn=die_with_parent)
         logf.close()
         self.procs[name] = p
+        self._modules[name] = module
+        self.started_by[name] = "fork" if refusal is None else "exec"
+        self._write_process_table()
         return p
+
+    def _write_process_table(self) -> None:
+        """RUN/processes.json: each process's PID and how it was started. A forked process's command
+        line is the supervisor's, so the CAN bus server recognises the run's processes by this."""
+        table = {"supervisor_pid": os.getpid(),
+                 "processes": {n: {"pid": p.pid, "module": self._modules[n], "start": self.started_by[n]}
+                               for n, p in self.procs.items()}}
+        tmp = self.run_dir / "processes.json.tmp"
+        tmp.write_text(json.dumps(table, indent=1))
+        tmp.replace(self.run_dir / "processes.json")
+
+    def _preload(self) -> None:
+        """Import the processes' modules here, to fork them (runtime.fork_start), unless a process is
+        launched through a command (ip netns exec, ssh) or forking is turned off."""
+        launched = [n for n in (*(p.name for p in self.processes), "canbus") if self.deployment.launch_of(n)]
+        self.fork_refused = (f"{launched[0]} is launched with {self.deployment.launch_of(launched[0])[0]}"
+                             if launched else fork_refusal(preloading=True))
+        if self.fork_refused is None:
+            preload([p.module for p in self.processes] + [CAN_BUS_MODULE])
 
     def _can_config(self) -> CanConfig:
         from transport.can_bus import vcan_available
@@ -614,15 +648,28 @@ class Supervisor:
         prev_term = signal.signal(signal.SIGTERM, lambda *_: setattr(self, "_interrupted", True))
         t_wall = time.monotonic()
         try:
+            self._preload()
             cfg = self._configure()
+            # absolute: a process may change its working directory while it runs (fmpy enters the
+            # FMU's binaries folder to load it), and the bus server resolves a relative --config
+            # against the working directory it finds, which once named the run's own plant a stranger
+            argv = ["--config", str((self.run_dir / "config.json").resolve())]
+            if self.fork_refused is None:
+                # forked before the router opens (its threads would not survive a fork), they wait
+                # for it at the gate
+                self._gate = StartGate()
+                for spec in self.processes:
+                    if fork_refusal() is not None:
+                        break   # the rest are exec'd once the router is open
+                    self._spawn(spec.name, spec.module, argv)
             self.cp = ControlPlane(open_session("router", cfg.zenoh_endpoint, cfg.allow_network, cfg.zenoh_auth_file or None), cfg.run_id)
             self._health_q = self.cp.subscribe_queue("health", "*")
             self._reports_q = self.cp.subscribe_queue("report", "*")
+            if self._gate is not None:
+                self._gate.open()
             for spec in self.processes:
-                # absolute: a process may change its working directory while it runs (fmpy enters the
-                # FMU's binaries folder to load it), and the bus server resolves a relative --config
-                # against the working directory it finds, which once named the run's own plant a stranger
-                self._spawn(spec.name, spec.module, ["--config", str((self.run_dir / "config.json").resolve())])
+                if spec.name not in self.procs:
+                    self._spawn(spec.name, spec.module, argv)
             self._say(f"{self.scenario.name}: {self.scenario.title}\n"
                       f"run folder {self.run_dir}; {cfg.time_mode}; "
                       f"{safety_words(cfg.safety, self.scenario.ecu.safety)}")

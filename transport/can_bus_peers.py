@@ -6,6 +6,9 @@ in another network namespace (through ``/proc/PID/net/tcp`` of a process there);
 works on Unix sockets only. A client is one of the run's own processes when its command line is
 ``python -m <module> --config <run_dir>/config.json`` and it descends from whoever started the
 server (the supervisor): a copied command line alone does not make a process one of the rig's.
+A process the supervisor forked (``runtime.fork_start``) has the supervisor's command line; it is
+one of the run's own when the run's table of processes (``RUN/processes.json``, written by the
+supervisor, :func:`forked_processes`) gives its PID, and it descends from the supervisor too.
 Anyone else is a stranger, named by PID and command line, or by address when no process is found.
 A look-up reads /proc for 10-30 ms, so the server runs it off its bus loop.
 """
@@ -239,15 +242,31 @@ def _descends_from(pid: int, ancestor: int) -> bool:
     return False
 
 
+def forked_processes(run_dir: str | None) -> dict[int, tuple[str, str]]:
+    """PID -> (the rig's name, module) of the processes the supervisor forked, from the run's table
+    (``RUN/processes.json``); empty without one or for a table that cannot be read."""
+    if run_dir is None:
+        return {}
+    try:
+        with open(os.path.join(run_dir, "processes.json"), encoding="utf-8") as handle:
+            table = json.load(handle)
+        return {int(e["pid"]): (str(n), str(e.get("module", ""))) for n, e in table["processes"].items()
+                if e.get("start") == "fork"}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
 def identify_peer(peer: tuple[str, int], server_end: tuple[str, int],
-                  run_config: str | None, starter_pid: int | None = None) -> PeerIdentity:
+                  run_config: str | None, starter_pid: int | None = None,
+                  forked: dict[int, tuple[str, str]] | None = None) -> PeerIdentity:
     """Who is the client connected from ``peer`` to the server's ``server_end``: its process (pid,
     parent, uid, command line) and whether it is one of the rig's own, i.e. its command line has
     ``--config`` pointing (relative to its working directory) at ``run_config``, the real path of
-    this run's config.json (None: nobody can be recognised), and, given ``starter_pid`` (the
-    process that started the server: the supervisor), it descends from that process, so that a
-    command line copied from ``ps`` by an outsider does not pass. Never raises for a process that
-    went away or may not be looked into: ``how`` says what was found."""
+    this run's config.json (None: nobody can be recognised), or ``forked`` (:func:`forked_processes`)
+    names its PID, and, given ``starter_pid`` (the process that started the server: the
+    supervisor), it descends from that process, so that a command line copied from ``ps`` by an
+    outsider does not pass. Never raises for a process that went away or may not be looked into:
+    ``how`` says what was found."""
     pid, uid, how = find_socket_owner(peer, server_end)
     ident = PeerIdentity(how=how, pid=pid, uid=uid)
     if pid is not None:
@@ -271,6 +290,10 @@ def identify_peer(peer: tuple[str, int], server_end: tuple[str, int],
                         pass
                 ident.config = os.path.realpath(config) if os.path.isabs(config) else config
                 ident.own = run_config is not None and ident.config == run_config
+        if not ident.own and forked and pid in forked and run_config is not None:
+            ident.module = forked[pid][1] or ident.module
+            ident.config, ident.own = run_config, True
+            ident.how += "; forked by the supervisor (RUN/processes.json)"
     address = f"{peer[0]}:{peer[1]}"
     claims = ""
     if ident.own and pid is not None and starter_pid is not None and not _descends_from(pid, starter_pid):
@@ -280,7 +303,7 @@ def identify_peer(peer: tuple[str, int], server_end: tuple[str, int],
                       f"{starter_pid} is not among its ancestors)")
     if ident.own:
         module = ident.module or ""
-        ident.name = RIG_MODULE_NAMES.get(module) or module or f"pid {pid}"
+        ident.name = RIG_MODULE_NAMES.get(module) or (forked or {}).get(pid, ("",))[0] or module or f"pid {pid}"
     elif pid is not None:
         ident.name = _short(f"stranger pid {pid}{claims} ({' '.join(ident.cmdline or ['?'])})", 120)
     else:

@@ -30,7 +30,8 @@ input by kind) and, on Linux, finds the process at the other end (:func:`identif
 client's socket in ``/proc/net/tcp`` and the process holding it in ``/proc/*/fd``; a background
 thread does it, never the bus loop). Given the run folder (``run_dir``), a client whose command
 line says ``--config <run_dir>/config.json`` and that descends from the process that started the
-server (the supervisor) is one of the rig's own, named by its module ("plant", "ecu", ...); anyone
+server (the supervisor) is one of the rig's own, named by its module ("plant", "ecu", ...), and so
+is a process the supervisor forked and names in ``RUN/processes.json`` (``runtime.fork_start``); anyone
 else is a stranger, named by PID and command line, or by address when no process can be found.
 :meth:`VirtualCanServer.members_report` is that record; the process writes it to
 ``--report-file`` every second and on exit (docs/can_wire.md, "Who is on the bus").
@@ -56,7 +57,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from transport.can_bus_channel import BusChannel, BusClient, BusFrame, PeerIdentity
-from transport.can_bus_peers import _id_text, _short, identify_peer, rig_starter_pid, write_report
+from transport.can_bus_peers import _id_text, _short, forked_processes, identify_peer, rig_starter_pid, write_report
 from transport.can_bus_timing import DEFAULT_BITRATE_BPS, arbitration_key, can_frame_bit_count
 from transport.socketcand_protocol import ProtocolError, format_frame, parse_send, take_command
 
@@ -525,7 +526,8 @@ class VirtualCanServer:
                         ident = PeerIdentity(how="not looked up: the server was stopping",
                                              name=f"stranger at {client.peer}")
                     else:
-                        ident = identify_peer(peer, local, self._run_config, self._starter_pid)
+                        ident = identify_peer(peer, local, self._run_config, self._starter_pid,
+                                              forked_processes(self.run_dir))
                 except Exception as exc:  # noqa: BLE001 - a lookup must never take the bus down
                     log.exception("client %d (%s): looking up its process failed", client.number, peer)
                     ident = PeerIdentity(how=f"lookup failed: {exc!r}", name=f"stranger at {client.peer}")

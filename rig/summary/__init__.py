@@ -22,6 +22,10 @@ def _timing(sup, sim_s: float, wall_total_s: float, reports: dict) -> dict:
         # (real time: frame 0, which the supervisor sets 0.3 s after the start command)
         "startup_wall_time_s": (round(sup.first_tick_mono - sup.started_mono, 3)
                                 if getattr(sup, "first_tick_mono", None) is not None else None),
+        # forked from the supervisor (its imports shared: runtime.fork_start) or exec'd, and why
+        "process_start": {"forked": sorted(n for n, b in getattr(sup, "started_by", {}).items() if b == "fork"),
+                          "execed": sorted(n for n, b in getattr(sup, "started_by", {}).items() if b == "exec"),
+                          "exec_because": getattr(sup, "fork_refused", None)},
         "realtime_factor": round(sim_s / sup.wall_s, 3) if sup.wall_s > 0 else None,
         "deadline_misses": {n: c.get("deadline_misses", 0) for n, c in clocks.items()},
         "slow_process_waits": getattr(sup, "busy_extensions", 0),

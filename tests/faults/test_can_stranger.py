@@ -62,14 +62,18 @@ def test_a_stranger_replaying_and_forging_steering_commands_is_named_and_fails_t
     print(f"\n[can stranger] {me[0]['name']}: {me[0]['frames_from']}; reason: {s['reason'][:300]}")
 
 
-def test_a_run_with_a_relative_out_folder_knows_all_its_own_processes(tmp_path, rig):
+@pytest.mark.parametrize("start", ["fork", "exec"])
+def test_a_run_with_a_relative_out_folder_knows_all_its_own_processes(tmp_path, rig, start):
     """The catalogue in CI once named the run's own plant a stranger: the run's folder was relative
     (``--out ci-artifacts/...``), the processes got a relative --config, and the bus server resolved
     it against the plant's working directory at that moment, which was the FMU's binaries folder
-    (fmpy changes into it while it loads the model). The supervisor now passes an absolute --config."""
+    (fmpy changes into it while it loads the model). The supervisor now passes an absolute --config.
+    Forked processes (runtime.fork_start) have the supervisor's command line and are known by the
+    run's table of processes instead; exec'd ones (``VVE_RIG_FORK=0``) by their command line."""
     import subprocess
+    env = dict(os.environ, VVE_RIG_FORK="1" if start == "fork" else "0")
     p = subprocess.run([*rig.command(), "up", "--out", "rel/run", "--scenario", "fars145", "--quiet"], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+                       capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL, env=env)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     run = tmp_path / "rel" / "run"
     members = json.loads((run / "canbus.json").read_text())
@@ -77,5 +81,11 @@ def test_a_run_with_a_relative_out_folder_knows_all_its_own_processes(tmp_path, 
     assert {c["name"] for c in members["clients"]} == {"ecu", "plant"} and not members["strangers"]
     assert all(c["own"] and c["config"] == config for c in members["clients"])
     assert json.loads((run / "summary.json").read_text())["verdict"] == "pass"
-    for c in members["clients"]:   # each was started with the absolute path
-        assert f"--config {config}" in c["cmdline"], c["cmdline"]
+    table = json.loads((run / "processes.json").read_text())["processes"]
+    assert {e["start"] for e in table.values()} == {start}, table
+    for c in members["clients"]:
+        assert table[c["name"]]["pid"] == c["pid"]
+        if start == "exec":   # each was started with the absolute path
+            assert f"--config {config}" in c["cmdline"], c["cmdline"]
+        else:
+            assert "forked by the supervisor" in c["identified_by"] and c["module"] == table[c["name"]]["module"]

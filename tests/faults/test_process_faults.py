@@ -20,16 +20,14 @@ pytestmark = pytest.mark.e2e
 
 
 def _pid_of(out: Path, module: str) -> int | None:
-    needle = f"{module} --config {out.resolve()}/config.json"
-    for pid in os.listdir("/proc"):
-        if pid.isdigit():
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            except OSError:
-                continue
-            if needle in cmd:
-                return int(pid)
-    return None
+    """The PID of the run's process of ``module``, from the run's table (RUN/processes.json: the
+    supervisor forks its processes, so their command lines are its own)."""
+    try:
+        table = json.loads((out / "processes.json").read_text())["processes"]
+    except (OSError, ValueError, KeyError):
+        return None
+    pids = [e["pid"] for e in table.values() if e.get("module") == module]
+    return pids[0] if pids else None
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
