@@ -13,6 +13,7 @@
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -25,11 +26,16 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from runtime import child_process
+from runtime.fork_server import ForkServer
+from runtime.fork_start import fork_refusal
 from runtime.output_dir import OutputError, check_output_dir
 
 
 class OptionError(ValueError):
     """An option of ``rig sweep`` or ``rig catalogue`` that cannot be used; the message names it."""
+
+
+RIG_MODULE = "rig.cli"   # what a fork server runs for ``rig``: its main(argv)
 
 
 def rig_command() -> list[str]:
@@ -59,24 +65,48 @@ class Run:
 
 
 def run_up(out: Path, *args: str, timeout_s: float | None = None, save_stdout: bool = False,
-           die_with_parent: bool = False) -> Run:
+           die_with_parent: bool = False, server: ForkServer | None = None) -> Run:
     """Run ``rig up --out OUT ARGS...`` to its end (stdin closed, output captured).
 
     A command that cannot be started gives a :class:`Run` with ``returncode`` None and the reason
     in ``stderr``; a run that outlasts ``timeout_s`` raises ``subprocess.TimeoutExpired``. With
     ``save_stdout`` the output is also kept as ``OUT/rig_up.stdout.txt`` (if the folder exists).
     With ``die_with_parent`` the ``rig up`` is ended (SIGTERM) if the thread that started it dies.
+    With ``server`` (:func:`fork_server`) the ``rig up`` is forked from it instead of exec'd (it
+    dies with the server, which dies with this process); should the server be gone, it is exec'd.
     """
     t0 = time.monotonic()
+    if server is not None:
+        try:
+            code, stdout, stderr = server.run(RIG_MODULE, ["up", "--out", str(out), *args], timeout_s=timeout_s)
+            return _finished(Run(code, out, stdout, stderr, time.monotonic() - t0), save_stdout)
+        except OSError:
+            pass   # the server is gone: exec as without one
     try:
         p = subprocess.run(up_command(out, *args), capture_output=True, text=True, timeout=timeout_s,
                            stdin=subprocess.DEVNULL, preexec_fn=child_process.die_with_parent if die_with_parent else None)
     except OSError as exc:
         return Run(None, out, "", f"rig up did not start: {exc}", round(time.monotonic() - t0, 3))
-    run = Run(p.returncode, out, p.stdout, p.stderr, time.monotonic() - t0)
+    return _finished(Run(p.returncode, out, p.stdout, p.stderr, time.monotonic() - t0), save_stdout)
+
+
+def _finished(run: Run, save_stdout: bool) -> Run:
+    out = run.out
     if save_stdout and out.exists():
-        (out / "rig_up.stdout.txt").write_text(p.stdout)
+        (out / "rig_up.stdout.txt").write_text(run.stdout)
     return run
+
+
+def fork_server() -> tuple[ForkServer | None, str | None]:
+    """A fork server (runtime.fork_server) with ``rig up`` and its processes' modules imported, for
+    the runs of a campaign; or (None, why not): then each run is exec'd."""
+    from rig.process_table import CAN_BUS_MODULE, PROCESSES, VVE_LIVE_PROCESSES, VVE_REPLAY_PROCESSES
+    refusal = fork_refusal(preloading=True)
+    if refusal is not None:
+        return None, refusal
+    modules = dict.fromkeys([RIG_MODULE, "rig.supervisor", CAN_BUS_MODULE,
+                             *(p.module for p in (*PROCESSES, *VVE_REPLAY_PROCESSES, *VVE_LIVE_PROCESSES))])
+    return ForkServer.start(list(modules))
 
 
 def start_up(out: Path, *args: str) -> subprocess.Popen:
@@ -148,11 +178,13 @@ def run_all(plan: Iterable[PlannedRun], columns: Callable[[dict], dict], *, jobs
     rows: list[dict | None] = [None] * len(plan)
     done = errors = 0
 
+    server, _why_not = fork_server() if len(plan) > 1 else (None, None)   # each run exec'd without one
+
     def one(planned: PlannedRun) -> dict:
-        run = run_up(planned.out, *planned.args, save_stdout=save_stdout)
+        run = run_up(planned.out, *planned.args, save_stdout=save_stdout, server=server)
         return result_row(run, planned.key, columns, wall_digits)
 
-    with ThreadPoolExecutor(max_workers=default_jobs(jobs)) as pool:
+    with ThreadPoolExecutor(max_workers=default_jobs(jobs)) as pool, (server or contextlib.nullcontext()):
         futures = {pool.submit(one, p): i for i, p in enumerate(plan)}
         for fut in as_completed(futures):   # in this thread, one at a time
             row = rows[futures[fut]] = fut.result()

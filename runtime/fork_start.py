@@ -110,74 +110,88 @@ class StartGate:
         self._w = self._r = -1
 
 
-class ForkedProcess:
-    """A rig process forked from this one, with the parts of :class:`subprocess.Popen` the
-    supervisor uses (``pid``, ``returncode``, ``poll()``, ``wait(timeout)``).
+def fork_main(module: str, argv: list[str], *, stdout_fd: int, stderr_fd: int, env: dict[str, str],
+              gate: StartGate | None = None, close_fds=(), title: str | None = None,
+              new_session: bool = True, cwd: str | None = None) -> int:
+    """Fork a child that runs ``MODULE.main(argv)`` (preloaded: nothing is imported after the fork)
+    as ``python -m MODULE ARGV`` would, and return its PID.
 
-    In the child: its own session (as ``start_new_session``), SIGTERM should this process die
-    (``child_process.die_with_parent``), stdin from /dev/null and stdout and stderr to
-    ``log_fd``, ``env`` as its environment, default signal handlers, ``close_fds`` (the parent's
-    sockets it must not hold) closed; then, once ``gate`` opens, ``MODULE.main(argv)``, and its
+    In the child: its own session (``new_session``, as ``start_new_session``), SIGTERM should this
+    process die (``child_process.die_with_parent``), stdin from /dev/null and stdout and stderr to
+    the given fds, ``env`` as its environment, ``cwd``, default signal handlers, ``close_fds`` (the
+    parent's sockets it must not hold) closed; then, once ``gate`` opens, ``main(argv)``, and its
     exit code ends the child (never the parent's code after the fork).
     """
+    main = importlib.import_module(module).main
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:
+        _child(main, module, argv, stdout_fd, stderr_fd, env, gate, close_fds, title, new_session, cwd)
+    return pid
+
+
+def _child(main, module, argv, stdout_fd, stderr_fd, env, gate, close_fds, title, new_session, cwd) -> None:
+    code = 70   # EX_SOFTWARE, should anything below fail before main's own exit code
+    try:
+        for fd in close_fds:   # the parent's objects of them are never used or freed here
+            os.close(fd)
+        if title:
+            _set_thread_name(title)
+        for s in _SIGNALS_RESET:
+            signal.signal(s, signal.SIG_DFL)
+        if new_session:
+            os.setsid()
+        from runtime.child_process import die_with_parent
+        die_with_parent()
+        devnull = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(devnull, 0)
+        os.dup2(stdout_fd, 1)
+        os.dup2(stderr_fd, 2)
+        for fd in {devnull, stdout_fd, stderr_fd} - {0, 1, 2}:
+            os.close(fd)
+        sys.stdin = open(0, closefd=False)
+        sys.stdout = open(1, "w", buffering=1, closefd=False)   # PYTHONUNBUFFERED's line-at-a-time
+        sys.stderr = open(2, "w", buffering=1, closefd=False)
+        os.environ.clear()
+        os.environ.update(env)
+        if cwd is not None:
+            os.chdir(cwd)
+        sys.argv = [module, *argv]
+        if gate is not None:
+            gate.wait_in_child()
+        try:
+            rc = main(list(argv))
+            code = rc if isinstance(rc, int) else 0
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except BaseException:  # noqa: BLE001 - the child must end here, whatever happened
+        try:
+            traceback.print_exc()
+        except BaseException:  # noqa: BLE001
+            pass
+        code = 70 if code == 0 else code
+    finally:
+        try:
+            import logging
+            logging.shutdown()
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(code)
+
+
+class ForkedProcess:
+    """A rig process forked from this one (:func:`fork_main`, stdout and stderr to ``log_fd``, its
+    own session), with the parts of :class:`subprocess.Popen` the supervisor uses (``pid``,
+    ``returncode``, ``poll()``, ``wait(timeout)``)."""
 
     def __init__(self, module: str, argv: list[str], log_fd: int, env: dict[str, str],
                  gate: StartGate | None = None, close_fds=(), title: str | None = None) -> None:
         self.args = [sys.executable, "-m", module, *argv]   # what an exec'd start would have run
         self.returncode: int | None = None
-        main = importlib.import_module(module).main        # preloaded: no import after the fork
-        sys.stdout.flush()
-        sys.stderr.flush()
-        pid = os.fork()
-        if pid == 0:
-            self._child(main, argv, log_fd, env, gate, close_fds, title)   # never returns
-        self.pid = pid
-
-    @staticmethod
-    def _child(main, argv, log_fd, env, gate, close_fds, title) -> None:
-        code = 70   # EX_SOFTWARE, should anything below fail before main's own exit code
-        try:
-            if title:
-                _set_thread_name(title)
-            for fd in close_fds:   # the parent's objects of them are never used or freed here
-                os.close(fd)
-            for s in _SIGNALS_RESET:
-                signal.signal(s, signal.SIG_DFL)
-            os.setsid()
-            from runtime.child_process import die_with_parent
-            die_with_parent()
-            devnull = os.open(os.devnull, os.O_RDONLY)
-            os.dup2(devnull, 0)
-            os.dup2(log_fd, 1)
-            os.dup2(log_fd, 2)
-            os.close(devnull)
-            os.close(log_fd)
-            sys.stdin = open(0, closefd=False)
-            sys.stdout = open(1, "w", buffering=1, closefd=False)   # PYTHONUNBUFFERED's line-at-a-time
-            sys.stderr = open(2, "w", buffering=1, closefd=False)
-            os.environ.clear()
-            os.environ.update(env)
-            if gate is not None:
-                gate.wait_in_child()
-            try:
-                rc = main(list(argv))
-                code = rc if isinstance(rc, int) else 0
-            except SystemExit as exc:
-                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-        except BaseException:  # noqa: BLE001 - the child must end here, whatever happened
-            try:
-                traceback.print_exc()
-            except BaseException:  # noqa: BLE001
-                pass
-            code = 70 if code == 0 else code
-        finally:
-            try:
-                import logging
-                logging.shutdown()
-                sys.stdout.flush()
-                sys.stderr.flush()
-            finally:
-                os._exit(code)
+        self.pid = fork_main(module, argv, stdout_fd=log_fd, stderr_fd=log_fd, env=env, gate=gate,
+                             close_fds=close_fds, title=title)
 
     def poll(self) -> int | None:
         if self.returncode is None:

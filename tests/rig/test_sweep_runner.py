@@ -3,6 +3,7 @@ a stand-in `rig up` writes the files)."""
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -74,10 +75,24 @@ if "--fail" in args:
 """
 
 
-def test_run_all_keeps_the_order_of_the_plan_and_prints_the_progress(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("start", ["exec", "fork"])
+def test_run_all_keeps_the_order_of_the_plan_and_prints_the_progress(tmp_path, monkeypatch, capsys, start):
+    """Each run exec'd (``VVE_RIG_FORK=0``) or forked from the campaign's fork server
+    (runtime.fork_server, which runs ``runner.RIG_MODULE``'s main), with the same rows."""
     fake = tmp_path / "fake_rig.py"
     fake.write_text(FAKE_RIG)
     monkeypatch.setattr(runner, "rig_command", lambda: [sys.executable, str(fake)])
+    if start == "exec":
+        monkeypatch.setenv("VVE_RIG_FORK", "0")
+    else:   # the same script as a module the server imports
+        (tmp_path / "fake_rig_module.py").write_text("def main(argv):\n    import sys, pathlib\n    sys.argv = ['rig', *argv]\n"
+                                                     "    pathlib.Path(argv[2] + '.forked').touch()\n"
+                                                     + "\n".join("    " + line for line in FAKE_RIG.splitlines()) + "\n")
+        monkeypatch.setenv("PYTHONPATH", str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        monkeypatch.setattr(runner, "RIG_MODULE", "fake_rig_module")
+        started = []
+        real_start = runner.ForkServer.start
+        monkeypatch.setattr(runner.ForkServer, "start", lambda m: started.append(m) or real_start(m))
     plan = [PlannedRun(tmp_path / f"run{i}", ("--x", str(i), *(["--fail"] if i == 2 else [])), {"index": i})
             for i in range(5)]
     rows = run_all(plan, COLUMNS, jobs=3, progress=True, save_stdout=True)
@@ -89,3 +104,6 @@ def test_run_all_keeps_the_order_of_the_plan_and_prints_the_progress(tmp_path, m
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 5 and lines[-1].startswith("[" + "#" * 30 + "] 5/5 runs, 1 errors,")
     assert Path(rows[0]["run_dir"]) == tmp_path / "run0"
+    if start == "fork":
+        assert started and started[0][0] == "fake_rig_module"
+        assert all((tmp_path / f"run{i}.forked").exists() for i in range(5))   # the module ran, not the script
