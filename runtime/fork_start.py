@@ -8,7 +8,8 @@ itself (:class:`ForkedProcess`), which then runs its module's ``main(argv)`` wit
 import, as though started with ``python -m MODULE ARGV``.
 
 A fork copies only the thread that forks, so it is safe only before the supervisor has any other
-thread: before it opens its Zenoh router (whose runtime is threads) or starts a Python thread.
+thread: before it opens its Zenoh router (whose runtime is threads) or starts a Python thread,
+and with numpy's BLAS on one thread (``rig up`` sets ``OPENBLAS_NUM_THREADS=1`` unless it is set).
 :func:`fork_refusal` says why a fork is not safe (then the supervisor starts the process with
 exec, as before). Forked processes wait at a :class:`StartGate` until the supervisor has opened the
 router they connect to. ``VVE_RIG_FORK=0`` turns this off: every process is then exec'd.
@@ -40,18 +41,17 @@ def _threads_of_this_process() -> int:
         return -1
 
 
-_preloaded_tasks: int | None = None   # OS threads right after preload (numpy's OpenBLAS pool has its own)
+_preloaded = False
 
 
 def preload(modules) -> float:
     """Import ``modules`` (the processes' ``main`` modules) in this process; returns the CPU seconds
-    it took. Remembers how many OS threads the imports left (OpenBLAS starts its pool at import,
-    and stops it around a fork itself), so that :func:`fork_refusal` notices any thread after."""
-    global _preloaded_tasks
+    it took."""
+    global _preloaded
     c0 = time.process_time()
     for m in modules:
         importlib.import_module(m)
-    _preloaded_tasks = _threads_of_this_process()
+    _preloaded = True
     return time.process_time() - c0
 
 
@@ -64,13 +64,13 @@ def fork_refusal(env=os.environ, preloading: bool = False) -> str | None:
         return "no fork or no /proc here"
     if preloading:
         return None
-    if _preloaded_tasks is None:
+    if not _preloaded:
         return "the processes' modules were not preloaded"
     if threading.active_count() > 1:
         return f"{threading.active_count() - 1} Python thread(s) running"
-    if _threads_of_this_process() > _preloaded_tasks:
-        return (f"{_threads_of_this_process() - _preloaded_tasks} thread(s) more than after the imports "
-                f"(an open Zenoh session?)")
+    if _threads_of_this_process() != 1:
+        return (f"{_threads_of_this_process() - 1} other thread(s) in this process (an open Zenoh session, "
+                f"or numpy's BLAS pool: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')})")
     return None
 
 

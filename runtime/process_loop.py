@@ -37,6 +37,7 @@ RECORD_BATCH_FRAMES = 10
 INPUT_TIMEOUT_S = 10.0      # lockstep: inputs that were sent but have not arrived by then are lost
 SUPERVISOR_TIMEOUT_S = 30.0  # lockstep: no tick for this long means the supervisor is gone
 FINAL_DRAIN_TIMEOUT_S = 2.0
+PROFILE_ENV = "VVE_RIG_PROFILE"   # a folder: each process runs under cProfile and leaves NAME.prof there
 
 
 class InputReader(Protocol):
@@ -318,4 +319,13 @@ def process_main(cls: type[RigProcess], argv: list[str] | None = None) -> int:
         # A half-built process may hold a Zenoh session whose threads would keep it alive; exit
         # now so that the supervisor sees the exit at once instead of waiting for its health.
         os._exit(2)
-    return proc.run()
+    profile_dir = os.environ.get(PROFILE_ENV)
+    if not profile_dir:
+        return proc.run()
+    import cProfile   # a developer's view of where a process's time goes: DIR/<process>.prof (pstats)
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(proc.run)
+    finally:
+        Path(profile_dir).mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(str(Path(profile_dir) / f"{cls.name}.prof"))

@@ -99,6 +99,6 @@ def test_no_fork_with_a_thread_running_or_when_turned_off(child_module, monkeypa
     finally:
         stop.set()
         t.join()
-    monkeypatch.setattr(fork_start, "_preloaded_tasks", None)
+    monkeypatch.setattr(fork_start, "_preloaded", False)
     assert fork_refusal(env={}) == "the processes' modules were not preloaded"
     assert fork_refusal(env={}, preloading=True) is None
