@@ -3,7 +3,7 @@
 
     python benchmarks/rig_timing.py [--scenario fars145] [--lockstep-runs 3] [--realtime-runs 2]
                                     [--barriers udp,zenoh] [--rate-scales 1,10]
-                                    [--baseline SRC] [--catalogue]
+                                    [--baseline SRC] [--catalogue [ROUNDS]]
 
 Prints, per run, the real-time factor (simulated / wall time of the run phase), the start-up
 (from the start of the `rig up` process, the interpreter's own start included, to lockstep tick
@@ -18,7 +18,8 @@ work) beside it, and the rig's miss rate is printed against the loop's.
 ``--baseline SRC``: another source tree of the rig (``git worktree add /tmp/base COMMIT``) whose
 lockstep runs (and catalogue, with ``--catalogue``) alternate with this tree's, run the same way
 (``python -m rig.cli`` with that tree first on the path), and the ratios are printed.
-``--catalogue``: times ``rig catalogue`` (26 runs) once per tree, one after the other.
+``--catalogue [ROUNDS]``: times ``rig catalogue`` (26 runs) per tree, one after the other (the
+baseline first), ROUNDS times (default 1), and prints the median ratio and each round's.
 The machine's load average is printed beside each part: these machines are shared.
 """
 from __future__ import annotations
@@ -105,7 +106,8 @@ def main() -> int:
     ap.add_argument("--barriers", default="udp", help="lockstep barriers to compare, comma-separated (udp, zenoh)")
     ap.add_argument("--rate-scales", default="1", help="real-time runs at these --rate-scale values (e.g. 1,10)")
     ap.add_argument("--baseline", metavar="SRC", help="another source tree of the rig to compare with, run alternately")
-    ap.add_argument("--catalogue", action="store_true", help="also time `rig catalogue` (per tree, one after the other)")
+    ap.add_argument("--catalogue", type=int, nargs="?", const=1, default=0, metavar="ROUNDS",
+                    help="also time `rig catalogue` (per tree, one after the other, ROUNDS times; default 1)")
     ap.add_argument("--bare-loop", type=float, default=None, metavar="S", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.bare_loop is not None:
@@ -186,13 +188,19 @@ def main() -> int:
                   f"start-up {statistics.median(startup[a]) / statistics.median(startup[z]):.2f}x, outside the run "
                   f"phase {statistics.median(outside[a]) / statistics.median(outside[z]):.2f}x")
     if args.catalogue:
-        walls = {}
-        for tree, src in reversed(list(trees.items())):   # the baseline first: a warm cache favours the later
-            print(f"rig catalogue ({tree}), {load()}", flush=True)
-            walls[tree] = rig_catalogue(tmp / f"catalogue_{tree.replace(' ', '_')}", src)
-            print(f"rig catalogue ({tree}): {walls[tree]:.1f} s wall ({load()})", flush=True)
+        walls: dict[str, list[float]] = {tree: [] for tree in trees}
+        for r in range(args.catalogue):
+            for tree, src in reversed(list(trees.items())):   # the baseline first: a warm cache favours the later
+                print(f"rig catalogue ({tree}, round {r + 1}), {load()}", flush=True)
+                walls[tree].append(rig_catalogue(tmp / f"catalogue_{tree.replace(' ', '_')}_{r}", src))
+                print(f"rig catalogue ({tree}, round {r + 1}): {walls[tree][-1]:.1f} s wall ({load()})", flush=True)
+        for tree, w in walls.items():
+            print(f"rig catalogue ({tree}): median {statistics.median(w):.1f} s wall over {len(w)} round(s) "
+                  f"({', '.join(f'{x:.1f}' for x in w)})")
         if "baseline" in walls:
-            print(f"rig catalogue wall time, this tree / baseline: {walls['this tree'] / walls['baseline']:.2f}")
+            ratios = [a / b for a, b in zip(walls["this tree"], walls["baseline"])]
+            print(f"rig catalogue wall time, this tree / baseline: median {statistics.median(ratios):.2f} "
+                  f"(rounds: {', '.join(f'{x:.2f}' for x in ratios)})")
     for scale in args.rate_scales:
         frames = misses = 0
         bare_frames = bare_misses = 0

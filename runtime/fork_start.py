@@ -31,7 +31,11 @@ import time
 import traceback
 
 OPT_OUT_ENV = "VVE_RIG_FORK"
-_SIGNALS_RESET = (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD, signal.SIGPIPE)
+# the handlers a freshly started Python has (SIGINT raises KeyboardInterrupt; SIGPIPE and SIGXFSZ
+# ignored, so that writes raise instead), whatever the parent had set
+_FRESH_HANDLERS = ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL),
+                   (signal.SIGCHLD, signal.SIG_DFL), (signal.SIGPIPE, signal.SIG_IGN),
+                   (signal.SIGXFSZ, signal.SIG_IGN))
 
 
 def _threads_of_this_process() -> int:
@@ -118,7 +122,7 @@ def fork_main(module: str, argv: list[str], *, stdout_fd: int, stderr_fd: int, e
 
     In the child: its own session (``new_session``, as ``start_new_session``), SIGTERM should this
     process die (``child_process.die_with_parent``), stdin from /dev/null and stdout and stderr to
-    the given fds, ``env`` as its environment, ``cwd``, default signal handlers, ``close_fds`` (the
+    the given fds, ``env`` as its environment, ``cwd``, a fresh interpreter's signal handlers, ``close_fds`` (the
     parent's sockets it must not hold) closed; then, once ``gate`` opens, ``main(argv)``, and its
     exit code ends the child (never the parent's code after the fork).
     """
@@ -138,8 +142,8 @@ def _child(main, module, argv, stdout_fd, stderr_fd, env, gate, close_fds, title
             os.close(fd)
         if title:
             _set_thread_name(title)
-        for s in _SIGNALS_RESET:
-            signal.signal(s, signal.SIG_DFL)
+        for signum, handler in _FRESH_HANDLERS:
+            signal.signal(signum, handler)
         if new_session:
             os.setsid()
         from runtime.child_process import die_with_parent

@@ -16,12 +16,14 @@ from runtime import fork_start
 from runtime.fork_start import ForkedProcess, StartGate, fork_refusal, preload
 
 MODULE = '''
-import os, sys, time
+import os, signal, sys, time
 def main(argv):
     out = argv[0]
+    fresh = (signal.getsignal(signal.SIGINT) is signal.default_int_handler
+             and signal.getsignal(signal.SIGPIPE) == signal.SIG_IGN)   # as a fresh interpreter has them
     with open(out, "w") as f:
         f.write(" ".join([os.environ.get("FORK_TEST", "-"), str(os.getsid(0) == os.getpid()),
-                          str(sys.stdin.read() == ""), *argv[1:]]))
+                          str(sys.stdin.read() == ""), str(fresh), *argv[1:]]))
     print("to stdout", flush=True)
     print("to stderr", file=sys.stderr, flush=True)
     if "exit3" in argv:
@@ -55,9 +57,13 @@ def _start(tmp_path, module, *args, gate=None):
 
 
 def test_a_forked_process_runs_main_with_its_argv_env_log_and_own_session(tmp_path, child_module):
-    p = _start(tmp_path, child_module, "a", "b")
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)   # whatever the parent has set
+    try:
+        p = _start(tmp_path, child_module, "a", "b")
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert p.wait(timeout=30) == 0 and p.poll() == 0
-    assert (tmp_path / "out.txt").read_text() == "env-seen True True a b"
+    assert (tmp_path / "out.txt").read_text() == "env-seen True True True a b"
     assert (tmp_path / "child.log").read_text().splitlines() == ["to stdout", "to stderr"]
     assert p.args[1:3] == ["-m", child_module]
     assert "FORK_TEST" not in os.environ   # the parent's environment is not touched
