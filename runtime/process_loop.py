@@ -303,7 +303,8 @@ class RigProcess:
 
 
 def process_main(cls: type[RigProcess], argv: list[str] | None = None) -> int:
-    """Entry point shared by the processes: ``python -m <pkg>.main --config run_dir/config.json``."""
+    """Entry point shared by the processes: ``python -m <pkg>.main --config run_dir/config.json``, or
+    the same ``main(argv)`` forked from the supervisor (``runtime.fork_start``)."""
     ap = argparse.ArgumentParser(prog=f"rig-{cls.name}")
     ap.add_argument("--config", required=True, type=Path, help="the run's config.json")
     args = ap.parse_args(argv)
