@@ -61,6 +61,9 @@ class ActuationParams:
         return params_from_dict(cls, values)
 
 
+_DEFAULT_PARAMS = ActuationParams()   # built and checked once, not at every call (the ECU calls every frame)
+
+
 def resistance_force_N(speed_mps: float, params: ActuationParams) -> float:
     """Aerodynamic drag plus rolling resistance [N], positive against forward motion."""
     p = params
@@ -76,7 +79,7 @@ def accel_to_torques(accel_mps2: float, speed_mps: float,
     Both are >= 0 and at most one is > 0. A non-finite ``accel_mps2`` or ``speed_mps`` maps to the
     maximum brake torque (the safe value).
     """
-    p = params if params is not None else ActuationParams()
+    p = params if params is not None else _DEFAULT_PARAMS
     if not (math.isfinite(accel_mps2) and math.isfinite(speed_mps)):
         return 0.0, p.brake_torque_max_Nm
     at_rest = abs(speed_mps) <= p.standstill_speed_mps

@@ -31,8 +31,11 @@ HELLO_EVERY_S = 0.2     # a process says hello again this often until its first 
 MAX_DATAGRAM = 65507
 
 
+_JSON = json.JSONEncoder(separators=(",", ":"))   # json.dumps would build one at every tick
+
+
 def _encode(obj: dict) -> bytes:
-    return json.dumps(obj, separators=(",", ":")).encode()
+    return _JSON.encode(obj).encode()
 
 
 class UdpBarrierServer:

@@ -37,6 +37,8 @@ RECORD_BATCH_FRAMES = 10
 INPUT_TIMEOUT_S = 10.0      # lockstep: inputs that were sent but have not arrived by then are lost
 SUPERVISOR_TIMEOUT_S = 30.0  # lockstep: no tick for this long means the supervisor is gone
 FINAL_DRAIN_TIMEOUT_S = 2.0
+# json.dumps(data, separators=...) builds an encoder at every call; the same bytes from one encoder
+_RECORD_JSON = json.JSONEncoder(separators=(",", ":"))
 PROFILE_ENV = "VVE_RIG_PROFILE"   # a folder: each process runs under cProfile and leaves NAME.prof there
 
 
@@ -105,7 +107,7 @@ class RigProcess:
         self.sent[name] = self.sent.get(name, 0) + n
 
     def record(self, topic: str, t_ns: int, data: dict) -> None:
-        self._records.append((topic, t_ns, json.dumps(data, separators=(",", ":")).encode()))
+        self._records.append((topic, t_ns, _RECORD_JSON.encode(data).encode()))
 
     # --- the loop ---------------------------------------------------------------------------------
     def _flush_records(self, tick: int | None = None, final: bool = False) -> None:
@@ -323,8 +325,8 @@ def process_main(cls: type[RigProcess], argv: list[str] | None = None) -> int:
     profile_dir = os.environ.get(PROFILE_ENV)
     if not profile_dir:
         return proc.run()
-    import cProfile   # a developer's view of where a process's time goes: DIR/<process>.prof (pstats)
-    prof = cProfile.Profile()
+    import cProfile   # a developer's view of where a process's CPU goes: DIR/<process>.prof (pstats)
+    prof = cProfile.Profile(time.thread_time)   # CPU time: a wait for a tick or a frame costs none
     try:
         return prof.runcall(proc.run)
     finally:

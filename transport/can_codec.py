@@ -95,6 +95,61 @@ class _MessageSpec:
     signal_names: tuple[str, ...]  # payload signals, DBC order, without CRC / AliveCounter
     signal_set: frozenset[str]
     limits: dict[str, tuple[float, float]]
+    packing: tuple | None = None   # _packing(message): the payload signals laid out for _packed_payload / _unpacked_signals
+
+
+def _packing(message: Message) -> tuple | None:
+    """Per payload signal (name, conversion, start bit, bit mask, raw range, the scaled range as
+    cantools' strict check draws it, raw values of its value table), when every one is an Intel
+    integer signal; None otherwise (cantools then packs that message)."""
+    fields = []
+    for sig in message.signals:
+        if sig.name in _PROTECTION_SIGNALS:
+            continue
+        if sig.byte_order != "little_endian" or sig.is_float:
+            return None
+        raw_lo, raw_hi = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed \
+            else (0, (1 << sig.length) - 1)
+        tol = abs(sig.conversion.scale) * 1e-6   # cantools' own tolerance (Message._assert_signal_values_valid)
+        fields.append((sig.name, sig.conversion, sig.start, (1 << sig.length) - 1, raw_lo, raw_hi,
+                       -math.inf if sig.minimum is None else sig.minimum - tol,
+                       math.inf if sig.maximum is None else sig.maximum + tol,
+                       frozenset(sig.conversion.choices or ())))
+    return tuple(fields)
+
+
+def _packed_payload(packing: tuple, values: Mapping[str, Any], alive: int) -> bytes | None:
+    """The 8 payload bytes (CRC byte 0) that cantools' strict encode makes of ``values``, packed
+    here without its per-call checks and bit tables (half the plant's encode time), or None for
+    anything but plain numbers within range, which then go through cantools and its errors."""
+    acc = alive << 8
+    for name, conversion, start, mask, raw_lo, raw_hi, lo, hi, choices in packing:
+        value = values[name]
+        if type(value) not in _PLAIN_NUMBERS:
+            return None
+        raw = conversion.numeric_scaled_to_raw(value)
+        if type(raw) is not int or not raw_lo <= raw <= raw_hi:
+            return None
+        if not (raw in choices or lo <= value <= hi):
+            return None
+        acc |= (raw & mask) << start
+    return acc.to_bytes(FRAME_LENGTH, "little")
+
+
+_PLAIN_NUMBERS = frozenset((int, float, bool))
+
+
+def _unpacked_signals(packing: tuple, data: bytes) -> dict[str, Any]:
+    """The payload signals of ``data`` as cantools' ``decode_simple(decode_choices=False)`` gives
+    them (the same conversions, so the same values and types), in DBC order."""
+    acc = int.from_bytes(data, "little")
+    out = {}
+    for name, conversion, start, mask, raw_lo, _raw_hi, _lo, _hi, _choices in packing:
+        raw = (acc >> start) & mask
+        if raw_lo < 0 and raw > mask >> 1:   # two's complement
+            raw -= mask + 1
+        out[name] = conversion.raw_to_scaled(raw, False)
+    return out
 
 
 def _sealed(spec: _MessageSpec, data: bytearray) -> can.Message:
@@ -170,7 +225,8 @@ class VehicleCanCodec:
                 raise ValueError(f"{where}: signal {signal.name} needs a minimum and a maximum")
             limits[signal.name] = (signal.minimum, signal.maximum)
         return _MessageSpec(message=message, name=message.name, frame_id=message.frame_id,
-                            signal_names=names, signal_set=frozenset(names), limits=limits)
+                            signal_names=names, signal_set=frozenset(names), limits=limits,
+                            packing=_packing(message))
 
     # ------------------------------------------------------------------ lookup
 
@@ -281,13 +337,17 @@ class VehicleCanCodec:
                 raise ValueError(f"{spec.name}: alive counter must be an int in "
                                  f"0..{ALIVE_COUNTER_MODULO - 1}, got {counter!r}")
             alive = counter
-        values[CRC_SIGNAL] = 0
-        values[ALIVE_COUNTER_SIGNAL] = alive
+        payload = None if spec.packing is None else _packed_payload(spec.packing, values, alive)
+        return _sealed(spec, bytearray(payload if payload is not None else self._cantools_payload(spec, values, alive)))
+
+    @staticmethod
+    def _cantools_payload(spec: _MessageSpec, values: dict[str, Any], alive: int) -> bytes:
+        """The payload (CRC byte 0) as cantools' strict encode makes it, or its error as ValueError."""
         try:
-            data = bytearray(spec.message.encode(values, scaling=True, padding=False, strict=True))
+            return spec.message.encode({**values, CRC_SIGNAL: 0, ALIVE_COUNTER_SIGNAL: alive},
+                                       scaling=True, padding=False, strict=True)
         except (EncodeError, ValueError, TypeError, OverflowError) as exc:
             raise ValueError(f"{spec.name}: cannot encode: {exc}") from exc
-        return _sealed(spec, data)
 
     def next_copy(self, msg: can.Message) -> can.Message:
         """``msg`` (a frame this codec encoded) again with its message's next alive counter and a
@@ -332,17 +392,26 @@ class VehicleCanCodec:
             return DecodedFrame(name=spec.name, frame_id=spec.frame_id, signals=dict(last[1]),
                                 alive_counter=data[1] & 0x0F, crc=data[0], timestamp=float(msg.timestamp),
                                 data=data)
-        try:
-            decoded = spec.message.decode_simple(data, decode_choices=False, scaling=True)
-        except (DecodeError, ValueError) as exc:
-            raise FrameError(f"{spec.name} (0x{spec.frame_id:03X}): cannot decode "
-                             f"{data.hex()}: {exc}") from exc
-        crc = decoded.pop(CRC_SIGNAL)
-        alive = decoded.pop(ALIVE_COUNTER_SIGNAL)
+        if spec.packing is not None:
+            decoded = _unpacked_signals(spec.packing, data)
+            crc, alive = data[0], data[1] & 0x0F   # their layout: _check_layout
+        else:
+            decoded = self._cantools_signals(spec, data)
+            crc = decoded.pop(CRC_SIGNAL)
+            alive = decoded.pop(ALIVE_COUNTER_SIGNAL)
         self._last_decoded[spec.frame_id] = (key, dict(decoded))
         return DecodedFrame(name=spec.name, frame_id=spec.frame_id, signals=decoded,
                             alive_counter=int(alive), crc=int(crc), timestamp=float(msg.timestamp),
                             data=data)
+
+    @staticmethod
+    def _cantools_signals(spec: _MessageSpec, data: bytes) -> dict[str, Any]:
+        """Every signal of ``data`` (CRC and AliveCounter too) as cantools decodes it."""
+        try:
+            return spec.message.decode_simple(data, decode_choices=False, scaling=True)
+        except (DecodeError, ValueError) as exc:
+            raise FrameError(f"{spec.name} (0x{spec.frame_id:03X}): cannot decode "
+                             f"{data.hex()}: {exc}") from exc
 
     # ------------------------------------------------------------------ recording
 

@@ -498,3 +498,91 @@ def test_codec_micro_benchmark(codec, capsys):
     with capsys.disabled():
         print(f"\n[can_codec] encode+decode: {per_frame_us:.1f} us per frame "
               f"({per_frame_us * 10 / 1000:.2f} ms per 10 ms cycle of 10 frames)")
+
+
+# ---------------------------------------------------------------- the codec's own packing against cantools
+
+def _draws(sig, rng):
+    """Values for one signal: inside, on and just beyond its range (within and past cantools'
+    tolerance), whole numbers, and bools for one-bit signals."""
+    lo, hi = sig.minimum, sig.maximum
+    tol = abs(sig.conversion.scale) * 1e-6
+    span = hi - lo
+    pick = rng.random()
+    if pick < 0.5:
+        return rng.uniform(lo, hi)
+    if pick < 0.6:
+        return rng.uniform(lo - 0.02 * span, hi + 0.02 * span)
+    if pick < 0.8:
+        return rng.choice([lo, hi, lo - tol / 2, hi + tol / 2, lo - 2 * tol, hi + 2 * tol, 0.0, -0.0])
+    if pick < 0.9:
+        return rng.randint(math.floor(lo) - 1, math.ceil(hi) + 1)
+    return rng.choice([True, False]) if sig.length == 1 else float(round(rng.uniform(lo, hi), 3))
+
+
+def test_the_codecs_packing_makes_cantools_strict_bytes_or_leaves_the_frame_to_cantools():
+    """VehicleCanCodec packs a payload itself (transport.can_codec._packed_payload, half the plant's
+    encode time); for 3000 random signal sets per message, on and past the ranges' edges, it makes
+    exactly cantools' strict bytes, and whatever cantools refuses it leaves to cantools (which then
+    raises as before)."""
+    import random
+    from transport.can_codec import _packed_payload
+    rng = random.Random(20261225)
+    codec = VehicleCanCodec()
+    packed = refused = 0
+    for name in codec.message_names():
+        spec = codec._by_name[name]
+        assert spec.packing is not None, name   # every message of vehicle.dbc is Intel integer signals
+        sigs = [s for s in spec.message.signals if s.name in spec.signal_set]
+        for trial in range(3000):
+            values = {s.name: _draws(s, rng) for s in sigs}
+            alive = trial % 16
+            ours = _packed_payload(spec.packing, values, alive)
+            try:
+                theirs = codec._cantools_payload(spec, values, alive)
+            except ValueError:
+                theirs = None
+            if ours is not None:
+                assert ours == theirs, (name, values, alive, ours.hex(), theirs and theirs.hex())
+                packed += 1
+            elif theirs is None:
+                refused += 1
+            else:   # left to cantools though it encodes: only for what the packing does not take
+                assert any(type(v) not in (int, float, bool) for v in values.values()), (name, values)
+    assert packed > 10_000 and refused > 1_000, (packed, refused)
+
+
+def test_encode_gives_the_same_frames_with_and_without_the_codecs_packing():
+    import dataclasses
+    ours, theirs = VehicleCanCodec(), VehicleCanCodec()
+    for name, spec in theirs._by_name.items():
+        theirs._by_name[name] = theirs._by_id[spec.frame_id] = dataclasses.replace(spec, packing=None)
+    signals = {"VehicleDynamics": {"LongitudinalSpeed": 12.345, "YawRate": -0.0123, "LongAccel": 1.5},
+               "SteeringCommand": {"SteerAngleCmd": 0.25, "CmdValid": 1, "SafetyFilterActive": True}}
+    for _ in range(20):   # through a full alive-counter cycle
+        for name, values in signals.items():
+            a, b = ours.encode(name, values), theirs.encode(name, values)
+            assert bytes(a.data) == bytes(b.data) and a.arbitration_id == b.arbitration_id
+    for codec in (ours, theirs):   # out of range: the same error from cantools either way
+        with pytest.raises(ValueError, match="VehicleDynamics: cannot encode: Expected signal \"LongitudinalSpeed\""):
+            codec.encode("VehicleDynamics", {"LongitudinalSpeed": 400.0, "YawRate": 0.0, "LongAccel": 0.0})
+
+
+def test_the_codecs_unpacking_gives_cantools_values_and_types_for_any_payload():
+    """decode unpacks the payload itself (transport.can_codec._unpacked_signals): for 5000 random
+    payloads per message and the extremes, the same signals, values and types (int or float: the
+    recorded JSON says 1 or 1.0) as cantools' decode_simple."""
+    import random
+    from transport.can_codec import _unpacked_signals
+    rng = random.Random(1225)
+    codec = VehicleCanCodec()
+    for name in codec.message_names():
+        spec = codec._by_name[name]
+        payloads = [bytes(8), b"\xff" * 8, b"\x00" + b"\x80" * 7, b"\x00" + b"\x7f" * 7]
+        payloads += [rng.randbytes(8) for _ in range(5000)]
+        for data in payloads:
+            theirs = codec._cantools_signals(spec, data)
+            assert theirs.pop("CRC") == data[0] and theirs.pop("AliveCounter") == data[1] & 0x0F
+            ours = _unpacked_signals(spec.packing, data)
+            assert list(ours) == list(theirs) == list(spec.signal_names)
+            assert [(type(v), v) for v in ours.values()] == [(type(v), v) for v in theirs.values()], (name, data.hex())
