@@ -14,10 +14,8 @@ from runtime.errors import RigError, ScenarioError
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
-    # one BLAS thread (unless set otherwise): the supervisor forks its processes (runtime.fork_start),
-    # which only a process of one thread may do, and numpy's OpenBLAS would start a pool at import;
-    # the rig's matrices are far too small to share out anyway
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from runtime.fork_start import one_blas_thread
+    one_blas_thread()   # the supervisor forks its processes, which a process of one thread only may
     from rig.supervisor import EXIT_ERROR, UpOptions, up
     try:
         opts = UpOptions(scenario=args.scenario, out=args.out, replace=args.replace, realtime=args.realtime,

@@ -196,13 +196,12 @@ class Supervisor:
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         launch = list(self.deployment.launch_of(name))   # e.g. ip netns exec HOST, or ssh HOST
-        refusal = self.fork_refused or (f"launched with {launch[0]}" if launch else fork_refusal())
+        # _preload has refused already where any process is launched through a command
+        refusal = self.fork_refused = self.fork_refused or fork_refusal()
         if refusal is None:
             inherited = [self.barrier.sock.fileno()] if isinstance(self.barrier, UdpBarrierServer) else []
             p = ForkedProcess(module, args, logf.fileno(), env, self._gate, close_fds=inherited, title=f"rig-{name}")
         else:
-            if self.fork_refused is None and name != "canbus":
-                self.fork_refused = refusal
             p = subprocess.Popen([*launch, sys.executable, "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, env=env, start_new_session=True,
                                  preexec_fn=die_with_parent)

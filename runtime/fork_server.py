@@ -57,11 +57,9 @@ def _recv_request(conn: socket.socket) -> tuple[dict, list[int]]:
 
 def serve(sock_path: str, modules: list[str]) -> int:
     from runtime.child_process import die_with_parent
-    from runtime.fork_start import fork_main, preload
+    from runtime.fork_start import fork_main, one_blas_thread, preload
     die_with_parent()
-    # one BLAS thread: numpy's OpenBLAS pool is not carried over a fork, and the rig's matrices
-    # are far too small to share out
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    one_blas_thread()
     preload(modules)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     stopping = []

@@ -48,15 +48,19 @@ def _threads_of_this_process() -> int:
 _preloaded = False
 
 
-def preload(modules) -> float:
-    """Import ``modules`` (the processes' ``main`` modules) in this process; returns the CPU seconds
-    it took."""
+def preload(modules) -> None:
+    """Import ``modules`` (the processes' ``main`` modules) in this process."""
     global _preloaded
-    c0 = time.process_time()
     for m in modules:
         importlib.import_module(m)
     _preloaded = True
-    return time.process_time() - c0
+
+
+def one_blas_thread() -> None:
+    """numpy's BLAS on one thread unless set otherwise: OpenBLAS starts a pool of threads when numpy
+    is imported, and a process with another thread may not fork (the rig's matrices are far too
+    small to share out anyway). Call it before numpy is imported."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def fork_refusal(env=os.environ, preloading: bool = False) -> str | None:

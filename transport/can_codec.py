@@ -118,6 +118,9 @@ def _packing(message: Message) -> tuple | None:
     return tuple(fields)
 
 
+_PLAIN_NUMBERS = frozenset((int, float, bool))   # what _packed_payload packs; anything else goes to cantools
+
+
 def _packed_payload(packing: tuple, values: Mapping[str, Any], alive: int) -> bytes | None:
     """The 8 payload bytes (CRC byte 0) that cantools' strict encode makes of ``values``, packed
     here without its per-call checks and bit tables (half the plant's encode time), or None for
@@ -135,8 +138,6 @@ def _packed_payload(packing: tuple, values: Mapping[str, Any], alive: int) -> by
         acc |= (raw & mask) << start
     return acc.to_bytes(FRAME_LENGTH, "little")
 
-
-_PLAIN_NUMBERS = frozenset((int, float, bool))
 
 
 def _unpacked_signals(packing: tuple, data: bytes) -> dict[str, Any]:
