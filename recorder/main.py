@@ -54,8 +54,11 @@ from mcap.writer import CompressionType, Writer
 
 from recorder.channels import schema_for
 from recorder.chunk_index_spool import spool_chunk_indexes
+from recorder.mcap_messages import MessageAppender
 from recorder.recovery import PROGRESS, PROGRESS_FILE, TIME_METADATA
 from runtime.control_plane import ControlPlane, decode_records, key_source, open_session, split_ticks
+from runtime.gc_pauses import freeze_long_lived
+from runtime.profiling import profiled
 from runtime.run_config import RunConfig
 
 log = logging.getLogger("recorder")
@@ -99,6 +102,7 @@ class McapRecorder:
         self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.NONE)
         self._w.start(profile="", library="vve-rig recorder")
         self._chunk_index_spool = spool_chunk_indexes(self._w, run_dir)
+        self._add_message = MessageAppender(self._w).add
         self._w.add_metadata(TIME_METADATA, {
             "wall_t0_ns": str(self.wall_t0_ns),
             "log_time": "wall_t0_ns + simulated time, ns since the Unix epoch",
@@ -147,8 +151,7 @@ class McapRecorder:
         return ch
 
     def _write(self, topic: str, t_ns: int, data: bytes) -> None:
-        self._w.add_message(self._channel(topic), log_time=self.wall_t0_ns + t_ns, data=data, publish_time=t_ns,
-                            sequence=self._seq[topic])
+        self._add_message(self._channel(topic), self.wall_t0_ns + t_ns, data, t_ns, self._seq[topic])
         self._seq[topic] += 1
         self.per_topic[topic] += 1
         self.records_written += 1
@@ -290,6 +293,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s recorder %(levelname)s %(message)s")
     cfg = RunConfig.read(args.config)
+    return profiled("recorder", lambda: _record(cfg))
+
+
+def _record(cfg: RunConfig) -> int:
     stop = {"now": False}
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
@@ -308,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         log.warning("no Foxglove channels in this recording: %s: %s", type(exc).__name__, exc)
     rec = McapRecorder(Path(cfg.run_dir), cfg.can.channel, wall_t0_ns=wall_t0_ns, foxglove=fox,
                        lockstep_processes=cfg.lockstep_processes)
+    freeze_long_lived()   # the writer, schemas and Foxglove scene live for the run (runtime.gc_pauses)
     expected: dict[str, int] | None = None
     finish_deadline = None
     missing: dict[str, int] = {}

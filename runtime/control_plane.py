@@ -50,6 +50,12 @@ def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[st
     # open() would wait this long (500 ms by default, a quarter of the rig's start-up) for peers
     # found by scouting, which is off
     c.insert_json5("scouting/delay", "0")
+    # Zenoh's shared-memory transport (on by default) maps a 16 MB pool the first time a process
+    # puts more than 3 KB, which is a record batch: 8-9 ms of CPU inside that put, about 0.2 s
+    # into a run, a missed real-time deadline in every process, and 28-76 MB more resident memory
+    # each (fars145: 563 MB for the six processes with it, 343 MB without).
+    # The rig's largest messages are a few tens of KB, which loopback TCP carries in microseconds.
+    c.insert_json5("transport/shared_memory/enabled", "false")
     c.insert_json5("listen/endpoints", json.dumps(listen or []))
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
     if auth_file:

@@ -30,6 +30,8 @@ import threading
 import time
 import traceback
 
+from runtime.gc_pauses import freeze_long_lived
+
 OPT_OUT_ENV = "VVE_RIG_FORK"
 # the handlers a freshly started Python has (SIGINT raises KeyboardInterrupt; SIGPIPE and SIGXFSZ
 # ignored, so that writes raise instead), whatever the parent had set
@@ -131,6 +133,7 @@ def fork_main(module: str, argv: list[str], *, stdout_fd: int, stderr_fd: int, e
     exit code ends the child (never the parent's code after the fork).
     """
     main = importlib.import_module(module).main
+    freeze_long_lived()   # the preloaded heap: never walked by the child's collector (runtime.gc_pauses)
     sys.stdout.flush()
     sys.stderr.flush()
     pid = os.fork()

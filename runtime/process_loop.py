@@ -24,7 +24,9 @@ from typing import Protocol
 from runtime.clock import ClockStats, Ratekeeper
 from runtime.control_plane import ControlPlane, encode_records, open_session
 from runtime.errors import RigError, RigTimeoutError
+from runtime.gc_pauses import freeze_long_lived
 from runtime.lockstep_barrier import UdpBarrierMember, ZenohBarrierMember
+from runtime.profiling import profiled
 from runtime.run_config import RunConfig
 from runtime.scenario import Scenario
 
@@ -39,7 +41,6 @@ SUPERVISOR_TIMEOUT_S = 30.0  # lockstep: no tick for this long means the supervi
 FINAL_DRAIN_TIMEOUT_S = 2.0
 # json.dumps(data, separators=...) builds an encoder at every call; the same bytes from one encoder
 _RECORD_JSON = json.JSONEncoder(separators=(",", ":"))
-PROFILE_ENV = "VVE_RIG_PROFILE"   # a folder: each process runs under cProfile and leaves NAME.prof there
 
 
 class InputReader(Protocol):
@@ -154,6 +155,7 @@ class RigProcess:
         signal.signal(signal.SIGINT, self._on_signal)
         signal.signal(signal.SIGTERM, self._on_signal)
         status = 0
+        freeze_long_lived()   # the links, models and codecs live for the run (runtime.gc_pauses)
         try:
             start = self._await_start()
             if start is not None:
@@ -322,13 +324,4 @@ def process_main(cls: type[RigProcess], argv: list[str] | None = None) -> int:
         # A half-built process may hold a Zenoh session whose threads would keep it alive; exit
         # now so that the supervisor sees the exit at once instead of waiting for its health.
         os._exit(2)
-    profile_dir = os.environ.get(PROFILE_ENV)
-    if not profile_dir:
-        return proc.run()
-    import cProfile   # a developer's view of where a process's CPU goes: DIR/<process>.prof (pstats)
-    prof = cProfile.Profile(time.thread_time)   # CPU time: a wait for a tick or a frame costs none
-    try:
-        return prof.runcall(proc.run)
-    finally:
-        Path(profile_dir).mkdir(parents=True, exist_ok=True)
-        prof.dump_stats(str(Path(profile_dir) / f"{cls.name}.prof"))
+    return profiled(cls.name, proc.run)

@@ -56,6 +56,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from runtime.gc_pauses import freeze_long_lived
+from runtime.profiling import profiled
 from transport.can_bus_channel import BusChannel, BusClient, BusFrame, PeerIdentity
 from transport.can_bus_peers import _id_text, _short, forked_processes, identify_peer, rig_starter_pid, write_report
 from transport.can_bus_timing import DEFAULT_BITRATE_BPS, arbitration_key, can_frame_bit_count
@@ -197,7 +199,8 @@ class VirtualCanServer:
         self._selector.register(self._wake_r, selectors.EVENT_READ, "wake")
         self._started_mono = time.monotonic()
         self._started_wall = time.time()
-        self._thread = threading.Thread(target=self._run, name="virtual-can-server", daemon=True)
+        self._thread = threading.Thread(target=lambda: profiled("canbus", self._run),
+                                        name="virtual-can-server", daemon=True)
         self._thread.start()
         if self.identify_peers:
             self._identify_thread = threading.Thread(target=self._identify_loop,
@@ -858,6 +861,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except OSError as exc:
             print(f"cannot listen on {args.host}:{args.port}: {exc}", file=sys.stderr)
             return 2
+        freeze_long_lived()   # the server's tables live for the run (runtime.gc_pauses)
         report(final=False)
         if args.ready_file:
             _write_ready_file(args.ready_file, server.port)

@@ -71,3 +71,31 @@ def test_router_and_client_exchange_json_and_runs_do_not_cross_talk():
     finally:
         for cp in (client, other, router):
             cp.close()
+
+
+def _shared_memory_maps() -> list[str]:
+    with open("/proc/self/maps") as maps:
+        return [line.split()[-1] for line in maps if "/dev/shm/" in line]
+
+
+def test_record_batches_go_over_tcp_not_zenohs_shared_memory():
+    """Zenoh's shared-memory transport, on by default, mapped a 16 MB pool (``/dev/shm/*.zenoh``)
+    the first time a process put more than 3 KB: 8-9 ms of CPU in that put, a missed real-time
+    deadline in every process 0.2 s into a run, and a segment left in /dev/shm by any process
+    killed with SIGKILL. The rig's sessions keep it off (runtime.control_plane.zenoh_config)."""
+    before = set(_shared_memory_maps())
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = ControlPlane(open_session("router", ep), "runA")
+    client = ControlPlane(open_session("client", ep), "runA")
+    recorder = ControlPlane(open_session("client", ep), "runA")
+    try:
+        q = recorder.subscribe_queue("rec", "*")
+        _wait_for_sample(q, lambda: client.put_bytes(b"", "rec", PROBE))
+        batches = [bytes([i]) * 8000 for i in range(3)]   # past Zenoh's 3 KB shared-memory threshold
+        for batch in batches:
+            client.put_bytes(batch, "rec", "plant")
+        assert [p for _k, p in _get_skipping_probes(q, 3)] == batches
+        assert set(_shared_memory_maps()) == before, "a Zenoh session mapped shared memory"
+    finally:
+        for cp in (client, recorder, router):
+            cp.close()

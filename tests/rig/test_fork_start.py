@@ -3,6 +3,7 @@ exec'd one would (its log, environment, exit code, session), waits at the start 
 supervisor refuses to fork once a thread runs (a fork keeps only the forking thread)."""
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import subprocess
@@ -16,9 +17,13 @@ from runtime import fork_start
 from runtime.fork_start import ForkedProcess, StartGate, fork_refusal, preload
 
 MODULE = '''
-import os, signal, sys, time
+import gc, os, signal, sys, time
 def main(argv):
     out = argv[0]
+    if "gc" in argv:
+        with open(out, "w") as f:
+            f.write(f"{gc.get_freeze_count()} {len(gc.get_objects())}")
+        return 0
     fresh = (signal.getsignal(signal.SIGINT) is signal.default_int_handler
              and signal.getsignal(signal.SIGPIPE) == signal.SIG_IGN)   # as a fresh interpreter has them
     with open(out, "w") as f:
@@ -67,6 +72,15 @@ def test_a_forked_process_runs_main_with_its_argv_env_log_and_own_session(tmp_pa
     assert (tmp_path / "child.log").read_text().splitlines() == ["to stdout", "to stderr"]
     assert p.args[1:3] == ["-m", child_module]
     assert "FORK_TEST" not in os.environ   # the parent's environment is not touched
+
+
+def test_the_child_never_walks_the_heap_it_inherited(tmp_path, child_module):
+    """runtime.gc_pauses: what the child inherits is in the collector's permanent generation
+    (a middle collection of it took 2.3-3.5 ms in a rig process, early in the run)."""
+    inherited = len(gc.get_objects())
+    assert _start(tmp_path, child_module, "gc").wait(timeout=30) == 0
+    frozen, walked = map(int, (tmp_path / "out.txt").read_text().split())
+    assert frozen > 0.9 * inherited and walked < frozen / 10
 
 
 def test_exit_codes_a_crash_and_a_signal_are_reported_as_popen_would(tmp_path, child_module):
