@@ -70,6 +70,10 @@ CHUNK_MAX_AGE_S = 2.0
 FINISH_TIMEOUT_S = 10.0
 TRIM_EVERY_S = 10.0      # malloc_trim costs well under a millisecond; a backlog's memory comes back within this
 TRIM_BELOW_BATCHES = 4   # ... once the queue is this short again
+# Real time: the recorder runs this much nicer than the processes with deadlines, so that a core
+# goes to them first (at --rate-scale 10 on 2 cores, rig misses 13 in 11676 frames beside a bare
+# loop's 1 in 4208 without it, 4 in 11659 beside 1 in 4216 with it; 2026-12-25).
+REALTIME_NICE = 10
 
 
 def _malloc_trim():
@@ -297,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _record(cfg: RunConfig) -> int:
+    if cfg.time_mode != "lockstep":
+        # the logger's batches wait in its queue; the plant's, ECU's and world's deadlines do not
+        os.nice(REALTIME_NICE)
     stop = {"now": False}
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
@@ -367,7 +374,7 @@ def _record(cfg: RunConfig) -> int:
         rec.close()
         if missing:
             log.error("records missing at close (process: count): %s", missing)
-        cp.put_json({**rec.report(), "missing": missing}, "report", "recorder")
+        cp.put_json({**rec.report(), "missing": missing, "nice": os.nice(0)}, "report", "recorder")
         time.sleep(0.05)
         cp.close()
     return 0

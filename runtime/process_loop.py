@@ -132,14 +132,21 @@ class RigProcess:
     def _wait_inputs(self, expect: dict[str, int], timeout_s: float = INPUT_TIMEOUT_S) -> None:
         deadline = time.monotonic() + timeout_s
         for reader in self.readers:
-            while any(reader.counts.get(m, 0) < n for m, n in expect.items() if m in reader.counts):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    short = {m: (reader.counts.get(m, 0), n) for m, n in expect.items()
-                             if m in reader.counts and reader.counts.get(m, 0) < n}
-                    raise RigTimeoutError(f"{self.name}: inputs did not arrive within {timeout_s} s "
-                                          f"(received, expected): {short}")
-                reader.poll(min(remaining, 0.5))
+            counts = reader.counts
+            # one message kind at a time: a poll takes in whatever arrives, so once the last kind
+            # has its count every kind has (at --rate-scale 10 the ECU polls 50 times a frame, and
+            # checking every kind after each poll was a tenth of its CPU)
+            for m, n in expect.items():
+                if m not in counts:
+                    continue
+                while counts[m] < n:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        short = {k: (counts.get(k, 0), v) for k, v in expect.items()
+                                 if k in counts and counts.get(k, 0) < v}
+                        raise RigTimeoutError(f"{self.name}: inputs did not arrive within {timeout_s} s "
+                                              f"(received, expected): {short}")
+                    reader.poll(min(remaining, 0.5))
 
     def _next_cmd(self, timeout: float) -> dict | None:
         try:

@@ -93,7 +93,7 @@ def parse_send(words: list[str]) -> tuple[int, bool, bytes]:
         raise ProtocolError("send_short", f"send needs id and dlc: {' '.join(words)[:60]!r}")
     id_text, dlc_text = words[1], words[2]
     byte_words = words[3:]
-    if any(len(b) > 2 for b in byte_words):
+    if byte_words and max(map(len, byte_words)) > 2:
         raise ProtocolError("bad_byte", f"data byte out of range in {' '.join(words)[:60]!r}")
     try:
         # isalnum() first: int(..., 16) also takes a sign and underscores ("+1", "1_0")
@@ -101,8 +101,9 @@ def parse_send(words: list[str]) -> tuple[int, bool, bytes]:
             raise ValueError
         can_id = int(id_text, 16)
         dlc = int(dlc_text, 16)
-        # fromhex() takes hex digits only; a one-digit byte is padded ("0" -> "00")
-        data = bytes.fromhex("".join(b if len(b) == 2 else "0" + b for b in byte_words))
+        # fromhex() takes hex digits only; a one-digit byte is padded ("0" -> "00"; zfill leaves
+        # a sign where it is, which fromhex then refuses)
+        data = bytes.fromhex("".join([b.zfill(2) for b in byte_words]))
     except ValueError:
         raise ProtocolError("bad_hex", f"bad hex in {' '.join(words)[:60]!r}") from None
     extended = len(id_text) == 8

@@ -1,6 +1,8 @@
 """`rig up --realtime`: the same processes paced by the wall clock. Deadlines are counted, never asserted."""
 from __future__ import annotations
 
+import os
+
 import pytest
 
 pytestmark = pytest.mark.e2e
@@ -22,6 +24,8 @@ def test_realtime_run_completes_counts_deadlines_and_loses_nothing(runs_dir, rig
         for name, c in s["links"][kind].items():
             assert c["sent"] > 0 and c["received"] == c["sent"], (name, c)
     assert "deadline misses:" in run.stdout
+    # the logger yields a core to the processes with deadlines (recorder.main.REALTIME_NICE)
+    assert s["recorder"]["nice"] == min(19, os.nice(0) + 10) and s["recorder"]["missing"] == {}
 
 
 def test_impairment_acts_in_real_time_too(runs_dir, rig):
