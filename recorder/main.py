@@ -71,8 +71,9 @@ FINISH_TIMEOUT_S = 10.0
 TRIM_EVERY_S = 10.0      # malloc_trim costs well under a millisecond; a backlog's memory comes back within this
 TRIM_BELOW_BATCHES = 4   # ... once the queue is this short again
 # Real time: the recorder runs this much nicer than the processes with deadlines, so that a core
-# goes to them first (at --rate-scale 10 on 2 cores, rig misses 13 in 11676 frames beside a bare
-# loop's 1 in 4208 without it, 4 in 11659 beside 1 in 4216 with it; 2026-12-25).
+# goes to them first. At --rate-scale 10 on 2 cores (one benchmark of 3 runs each, 2026-12-25):
+# 13 misses in 11676 frames without it, beside a bare loop's 1 in 4208; 4 in 11659 with it,
+# beside 1 in 4216. With four busy loops beside it, its queue still never held more than 2 batches.
 REALTIME_NICE = 10
 
 
