@@ -32,6 +32,16 @@ from runtime.errors import RigInitializationError
 _REC = struct.Struct("<HIq")  # topic length, data length, log time ns
 
 
+# json.dumps(obj, separators=...) builds an encoder at every call; the same bytes from one encoder
+_COMPACT_JSON = json.JSONEncoder(separators=(",", ":"))
+
+
+def encode_json(obj: Any) -> bytes:
+    """``obj`` as compact UTF-8 JSON: the payload of commands, health, acknowledgements, ticks and
+    records alike."""
+    return _COMPACT_JSON.encode(obj).encode()
+
+
 def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
                  allow_network: bool = False, auth_file: str | None = None) -> zenoh.Config:
     """``allow_network``: a deployment across hosts (``--allow-network``) puts the router on the
@@ -111,7 +121,7 @@ class ControlPlane:
         return pub
 
     def put_json(self, obj: Any, *parts: str) -> None:
-        self.publisher(*parts).put(json.dumps(obj, separators=(",", ":")).encode())
+        self.publisher(*parts).put(encode_json(obj))
 
     def put_bytes(self, payload: bytes, *parts: str) -> None:
         self.publisher(*parts).put(payload)

@@ -25,17 +25,12 @@ import queue
 import socket
 import time
 
+from runtime.control_plane import encode_json, key_source
+
 BARRIERS = ("udp", "zenoh")
 RESEND_S = 0.5          # a tick unanswered this long is sent again (a lost datagram; never on a quiet loopback)
 HELLO_EVERY_S = 0.2     # a process says hello again this often until its first tick
 MAX_DATAGRAM = 65507
-
-
-_JSON = json.JSONEncoder(separators=(",", ":"))   # json.dumps would build one at every tick
-
-
-def _encode(obj: dict) -> bytes:
-    return _JSON.encode(obj).encode()
 
 
 class UdpBarrierServer:
@@ -74,7 +69,7 @@ class UdpBarrierServer:
                 missing.discard(name)
 
     def tick(self, tick: dict) -> None:
-        self._last_tick = _encode(tick)
+        self._last_tick = encode_json(tick)
         for addr in self.members.values():
             self.sock.sendto(self._last_tick, addr)
 
@@ -137,7 +132,6 @@ class ZenohBarrierServer:
         pass   # Zenoh's reliable channel does not lose a tick
 
     def recv_ack(self, timeout_s: float) -> tuple[str, dict] | None:
-        from runtime.control_plane import key_source
         try:
             key, payload = self._acks.get(timeout=timeout_s)
         except queue.Empty:
@@ -169,7 +163,7 @@ class UdpBarrierMember:
         while True:
             now = time.monotonic()
             if self._last_k is None and now >= self._hello_at:
-                self.sock.send(_encode({"hello": self.name}))
+                self.sock.send(encode_json({"hello": self.name}))
                 self._hello_at = now + HELLO_EVERY_S
             wait = deadline - now
             if self._last_k is None:
@@ -194,7 +188,7 @@ class UdpBarrierMember:
 
     def ack(self, ack: dict) -> None:
         self._last_k = int(ack["k"])
-        self._last_ack = _encode(ack)
+        self._last_ack = encode_json(ack)
         self.sock.send(self._last_ack)
 
     def close(self) -> None:

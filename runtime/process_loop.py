@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Protocol
 
 from runtime.clock import ClockStats, Ratekeeper
-from runtime.control_plane import ControlPlane, encode_records, open_session
+from runtime.control_plane import ControlPlane, encode_json, encode_records, open_session
 from runtime.errors import RigError, RigTimeoutError
 from runtime.gc_pauses import freeze_long_lived
 from runtime.lockstep_barrier import UdpBarrierMember, ZenohBarrierMember
@@ -39,8 +39,6 @@ RECORD_BATCH_FRAMES = 10
 INPUT_TIMEOUT_S = 10.0      # lockstep: inputs that were sent but have not arrived by then are lost
 SUPERVISOR_TIMEOUT_S = 30.0  # lockstep: no tick for this long means the supervisor is gone
 FINAL_DRAIN_TIMEOUT_S = 2.0
-# json.dumps(data, separators=...) builds an encoder at every call; the same bytes from one encoder
-_RECORD_JSON = json.JSONEncoder(separators=(",", ":"))
 
 
 class InputReader(Protocol):
@@ -108,7 +106,7 @@ class RigProcess:
         self.sent[name] = self.sent.get(name, 0) + n
 
     def record(self, topic: str, t_ns: int, data: dict) -> None:
-        self._records.append((topic, t_ns, _RECORD_JSON.encode(data).encode()))
+        self._records.append((topic, t_ns, encode_json(data)))
 
     # --- the loop ---------------------------------------------------------------------------------
     def _flush_records(self, tick: int | None = None, final: bool = False) -> None:

@@ -139,7 +139,6 @@ def _packed_payload(packing: tuple, values: Mapping[str, Any], alive: int) -> by
     return acc.to_bytes(FRAME_LENGTH, "little")
 
 
-
 def _unpacked_signals(packing: tuple, data: bytes) -> dict[str, Any]:
     """The payload signals of ``data`` as cantools' ``decode_simple(decode_choices=False)`` gives
     them (the same conversions, so the same values and types), in DBC order."""

@@ -1,4 +1,5 @@
 """Zenoh control plane: two real sessions on loopback with scouting off; record batch framing."""
+import contextlib
 import queue
 import time
 
@@ -45,12 +46,22 @@ def _get_skipping_probes(q: "queue.SimpleQueue", n: int, timeout_s: float = 10.0
     return got
 
 
-def test_router_and_client_exchange_json_and_runs_do_not_cross_talk():
+@contextlib.contextmanager
+def _planes(*client_runs: str):
+    """A router's control plane for run A and one client's per run named, on a free loopback port;
+    all closed afterwards."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = ControlPlane(open_session("router", ep), "runA")
-    client = ControlPlane(open_session("client", ep), "runA")
-    other = ControlPlane(open_session("client", ep), "runB")
+    clients = [ControlPlane(open_session("client", ep), run) for run in client_runs]
     try:
+        yield router, *clients
+    finally:
+        for cp in (*clients, router):
+            cp.close()
+
+
+def test_router_and_client_exchange_json_and_runs_do_not_cross_talk():
+    with _planes("runA", "runB") as (router, client, other):
         q = router.subscribe_queue("ack", "*")
         q_b = ControlPlane(router.session, "runB").subscribe_queue("ack", "*")  # the router's view of run B
         # until each client's puts reach the router (no fixed sleep: the subscriptions spread when they do)
@@ -68,9 +79,6 @@ def test_router_and_client_exchange_json_and_runs_do_not_cross_talk():
         while not q.empty():
             late.append(q.get_nowait()[0])
         assert set(late) <= {f"rig/runA/ack/{PROBE}"}, late
-    finally:
-        for cp in (client, other, router):
-            cp.close()
 
 
 def _shared_memory_maps() -> list[str]:
@@ -84,11 +92,7 @@ def test_record_batches_go_over_tcp_not_zenohs_shared_memory():
     deadline in every process 0.2 s into a run, and a segment left in /dev/shm by any process
     killed with SIGKILL. The rig's sessions keep it off (runtime.control_plane.zenoh_config)."""
     before = set(_shared_memory_maps())
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = ControlPlane(open_session("router", ep), "runA")
-    client = ControlPlane(open_session("client", ep), "runA")
-    recorder = ControlPlane(open_session("client", ep), "runA")
-    try:
+    with _planes("runA", "runA") as (_router, client, recorder):
         q = recorder.subscribe_queue("rec", "*")
         _wait_for_sample(q, lambda: client.put_bytes(b"", "rec", PROBE))
         batches = [bytes([i]) * 8000 for i in range(3)]   # past Zenoh's 3 KB shared-memory threshold
@@ -96,6 +100,3 @@ def test_record_batches_go_over_tcp_not_zenohs_shared_memory():
             client.put_bytes(batch, "rec", "plant")
         assert [p for _k, p in _get_skipping_probes(q, 3)] == batches
         assert set(_shared_memory_maps()) == before, "a Zenoh session mapped shared memory"
-    finally:
-        for cp in (client, recorder, router):
-            cp.close()
