@@ -28,6 +28,7 @@ from runtime.bytecode_cache import child_env
 from runtime.child_process import die_with_parent
 from runtime.clock import process_start_monotonic
 from runtime.fork_start import ForkedProcess, StartGate, fork_refusal, preload
+from runtime.free_ports import free_port
 from runtime.lockstep_barrier import RESEND_S, UdpBarrierServer, ZenohBarrierServer
 from runtime.output_dir import check_output_dir, make_output_dir
 from rig.deployment import Deployment, load_deployment
@@ -95,14 +96,6 @@ def _cpu_ticks(path: str) -> int:
     """User + system CPU time in clock ticks from a /proc stat file (a process's: all its threads)."""
     f = _stat_fields(path)
     return int(f[11]) + int(f[12])
-
-
-def free_port(kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1") -> int:
-    """A port free on ``host`` now (an address of this machine; for another host's, a number that
-    is free here, which a bind there confirms or refuses with a clear message)."""
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 def new_run_dir(scenario: str, out: Path | None, replace: bool = False) -> Path:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from runtime.free_ports import free_port
 from transport.gnss_link import GnssSender
 from transport.udp_link import UdpEndpoint
 from virtual_env.trace_segment import load_trace
@@ -21,12 +22,6 @@ from virtual_env.trace_segment import load_trace
 DATA = Path(__file__).parent / "data"
 GPSD = shutil.which("gpsd") or next((p for p in ("/usr/sbin/gpsd", "/sbin/gpsd") if Path(p).exists()), None)
 pytestmark = pytest.mark.skipif(GPSD is None, reason="gpsd is not installed (./install.sh installs Debian's gpsd)")
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _read_json(conn: socket.socket, buf: bytearray, seconds: float) -> None:
@@ -44,7 +39,7 @@ def _read_json(conn: socket.socket, buf: bytearray, seconds: float) -> None:
 @contextlib.contextmanager
 def _watched_gpsd():
     """A real gpsd listening for NMEA on a UDP port: yields (udp_port, connection watching it)."""
-    udp_port, tcp_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    udp_port, tcp_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     gpsd = subprocess.Popen([GPSD, "-N", "-n", "-b", "-S", str(tcp_port), f"udp://127.0.0.1:{udp_port}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:

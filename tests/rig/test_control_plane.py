@@ -6,7 +6,7 @@ import time
 import pytest
 
 from runtime.control_plane import ControlPlane, decode_records, encode_records, open_session, zenoh_config
-from rig.supervisor import free_port
+from runtime.free_ports import free_port
 
 
 def test_record_batches_round_trip_and_truncation_is_detected():

@@ -9,7 +9,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,6 +23,7 @@ from rig.catalogue import CatalogueOptions, catalogue
 from rig.dask_executor import DaskExecutor, scheduler_address, source_fingerprint
 from rig.runner import OptionError
 from rig.sweep import SweepOptions, sweep
+from runtime.free_ports import free_port
 from runtime.scenario import SCENARIO_DIR
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
@@ -33,17 +33,11 @@ from repeat_catalogue import recording_digest  # noqa: E402  (the repeat check's
 WALL_COLUMNS = {"wall_s", "realtime_factor", "run_dir"}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class LocalDaskCluster:
     """``dask scheduler`` + ``dask worker --nworkers N --nthreads 1`` as real processes."""
 
     def __init__(self, folder: Path, nworkers: int = 2):
-        self.port = _free_port()
+        self.port = free_port()
         self.address = f"dask://127.0.0.1:{self.port}"
         env = {**os.environ, "TMPDIR": str(folder)}   # the workers' scratch folders, cleaned with tmp_path
         self.log = open(folder / "dask.log", "w")
@@ -194,7 +188,7 @@ def test_a_bad_executor_is_named(spec, message):
 def test_no_scheduler_is_named_before_the_sweep_folder_is_made(tmp_path, capsys, monkeypatch):
     from rig import dask_executor
     monkeypatch.setattr(dask_executor, "CONNECT_TIMEOUT_S", 2.0)
-    port = _free_port()
+    port = free_port()
     out = tmp_path / "never"
     assert sweep(SweepOptions(scenario="fars145", out=out, executor=f"dask://127.0.0.1:{port}", progress=False)) == 2
     assert f"no Dask scheduler answers at tcp://127.0.0.1:{port} within 2 s" in capsys.readouterr().err

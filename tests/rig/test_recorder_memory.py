@@ -16,7 +16,7 @@ from mcap.writer import CompressionType, Writer
 
 from recorder.chunk_index_spool import ChunkIndexSpool, spool_chunk_indexes
 from recorder.main import McapRecorder, _malloc_trim
-from rig.supervisor import free_port
+from runtime.free_ports import free_port
 from runtime.control_plane import encode_records
 
 ROOT = Path(__file__).resolve().parents[2]

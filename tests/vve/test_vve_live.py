@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from recorder.recovery import recover_messages
+from runtime.free_ports import free_port
 from virtual_env.frame_transform import transform_from_options
 
 pytestmark = pytest.mark.e2e
@@ -28,12 +29,6 @@ CAR_DRIVE = DATA / "rtklib-py_demo5_b34f_f.pos"
 WALK_UBX = DATA / "gnss_imu_walk_0827_gnss_1730.ubx"
 STATIC_NMEA = DATA / "nmea_navsat_driver_test_nmea.log"
 GPSD = shutil.which("gpsd") or next((p for p in ("/usr/sbin/gpsd", "/sbin/gpsd") if Path(p).exists()), None)
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _short_fars145(tmp_path: Path, duration_s: float) -> Path:
@@ -87,7 +82,7 @@ def _walk_nmea(tmp_path: Path) -> Path:
 
 @pytest.mark.skipif(GPSD is None, reason="gpsd is not installed (./install.sh installs Debian's gpsd)")
 def test_rig_up_through_the_real_gpsd_fed_a_recorded_nmea_log(tmp_path, rig):
-    udp_port, tcp_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    udp_port, tcp_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     gpsd = subprocess.Popen([GPSD, "-N", "-n", "-b", "-S", str(tcp_port), f"udp://127.0.0.1:{udp_port}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -119,7 +114,7 @@ def test_rig_up_through_the_real_gpsd_fed_a_recorded_nmea_log(tmp_path, rig):
 
 
 def test_rig_up_from_udp_fed_by_a_sender_process(tmp_path, rig):
-    port = _free_port(socket.SOCK_DGRAM)
+    port = free_port(socket.SOCK_DGRAM)
     with _gnss_play(rig, CAR_DRIVE, port, "--start", "2565", "--speed", "1.07"):
         run = rig.up(tmp_path / "run", "--scenario", str(_short_fars145(tmp_path, 8.0)), "--vve",
                      "--gnss", f"udp://127.0.0.1:{port}?from=127.0.0.1", "--gnss-mirror", "127.0.0.1:9",
@@ -171,7 +166,7 @@ def test_rig_up_from_a_serial_receiver_with_a_given_transform_and_its_unplugging
 
 
 def test_a_live_source_that_sends_nothing_fails_at_set_up(tmp_path, rig):
-    port = _free_port(socket.SOCK_DGRAM)
+    port = free_port(socket.SOCK_DGRAM)
     run = rig.up(tmp_path / "run", "--scenario", "fars145", "--vve", "--gnss", f"udp://127.0.0.1:{port}",
                  "--gnss-wait", "1.5", "--quiet", timeout_s=60)
     assert run.returncode == 2
@@ -191,7 +186,7 @@ def test_a_live_source_below_the_minimum_quality_fails_at_set_up_naming_the_opti
     gga = [l for l in _walk_nmea(tmp_path).read_bytes().splitlines() if l.startswith(b"$GNGGA")]
     plain = tmp_path / "walk_single.nmea"
     plain.write_bytes(b"".join(re.sub(rb"^\$([^*]*)\*[0-9A-F]{2}$", single, l) + b"\r\n" for l in gga))
-    port = _free_port(socket.SOCK_DGRAM)
+    port = free_port(socket.SOCK_DGRAM)
     with _gnss_play(rig, plain, port, "--start", "20", "--speed", "4"):
         run = rig.up(tmp_path / "run", "--scenario", "fars145", "--vve", "--gnss", f"udp://127.0.0.1:{port}",
                      "--gnss-wait", "3", "--quiet", timeout_s=60)
