@@ -83,18 +83,21 @@ def load() -> str:
 BARE_LOOP_MAX_S = 120.0
 
 
-def bare_loop(max_s: float) -> int:
+def bare_loop(max_s: float, rt_priority: int) -> int:
     """A 100 Hz loop on runtime.clock.Ratekeeper doing nothing, until a line on stdin (or
-    ``max_s``); prints its clock statistics as JSON."""
+    ``max_s``), at the rig's scheduling (``rig up --rt-priority``: the same policy as the rig's
+    loops, so that like is compared with like); prints its clock statistics as JSON."""
     import select
     from runtime.clock import Ratekeeper
+    from runtime.realtime_priority import raise_to_realtime
+    scheduling = raise_to_realtime(rt_priority, "the bare loop")
     rk = Ratekeeper(100.0)
     end = time.monotonic() + max_s
     while time.monotonic() < end:
         rk.wait()
         if select.select([sys.stdin], [], [], 0)[0]:
             break
-    print(json.dumps(rk.stats.summary()))
+    print(json.dumps({**rk.stats.summary(), "scheduling": scheduling}))
     return 0
 
 
@@ -108,10 +111,15 @@ def main() -> int:
     ap.add_argument("--baseline", metavar="SRC", help="another source tree of the rig to compare with, run alternately")
     ap.add_argument("--catalogue", type=int, nargs="?", const=1, default=0, metavar="ROUNDS",
                     help="also time `rig catalogue` (per tree, one after the other, ROUNDS times; default 1)")
+    ap.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                    help="real-time runs: `rig up --rt-priority P` (default: rig up's own), the bare loop alike")
     ap.add_argument("--bare-loop", type=float, default=None, metavar="S", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.rt_priority is None:
+        from runtime.realtime_priority import DEFAULT_PRIORITY
+        args.rt_priority = DEFAULT_PRIORITY
     if args.bare_loop is not None:
-        return bare_loop(args.bare_loop)
+        return bare_loop(args.bare_loop, args.rt_priority)
     args.rate_scales = [int(v) for v in args.rate_scales.split(",") if v]
     barriers = [b for b in args.barriers.split(",") if b]
     trees = {"this tree": HERE}
@@ -207,14 +215,17 @@ def main() -> int:
         for i in range(args.realtime_runs):
             # a bare 100 Hz loop beside the run, on the same clock code, for as long as the run goes:
             # what the machine itself allows a process that does nothing
-            bare = subprocess.Popen([sys.executable, __file__, "--bare-loop", str(BARE_LOOP_MAX_S)],
+            bare = subprocess.Popen([sys.executable, __file__, "--bare-loop", str(BARE_LOOP_MAX_S),
+                                     "--rt-priority", str(args.rt_priority)],
                                     stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
             s = rig_up(tmp / f"realtime{scale}_{i}", "--scenario", args.scenario, "--realtime",
-                       "--rate-scale", str(scale), "--quiet")
+                       "--rate-scale", str(scale), "--rt-priority", str(args.rt_priority), "--quiet")
             out, _ = bare.communicate("stop\n", timeout=60)
             b = json.loads(out)
             print(f"realtime run {i} at --rate-scale {scale}: verdict {s['verdict']}, "
-                  f"real-time factor {s['realtime_factor']:.3f}")
+                  f"real-time factor {s['realtime_factor']:.3f}; scheduling: "
+                  + ", ".join(f"{n} {w}" for n, w in sorted((s.get("scheduling") or {}).items()))
+                  + f"; the bare loop {b.get('scheduling', 'normal')}")
             for proc, c in sorted(s["clocks"].items()):
                 frames += c["frames"] + c["deadline_misses"]
                 misses += c["deadline_misses"]
@@ -228,7 +239,8 @@ def main() -> int:
                   f"p99 {b['lateness_p99_ms']:.2f} ms, max {b['lateness_max_ms']:.2f} ms  (a 100 Hz loop beside it)")
         if frames and bare_frames:
             rate, bare_rate = misses / frames, bare_misses / bare_frames
-            ratio = f"{rate / bare_rate:.2f}x the bare loop's" if bare_rate else "the bare loop missed none"
+            ratio = (f"{rate / bare_rate:.2f}x the bare loop's" if bare_rate else
+                     "neither missed" if not misses else "the bare loop missed none")
             print(f"realtime deadline-miss rate at --rate-scale {scale}: rig {misses}/{frames} = {100 * rate:.3f} % "
                   f"per process, bare loop {bare_misses}/{bare_frames} = {100 * bare_rate:.3f} % ({ratio})")
     shutil.rmtree(tmp, ignore_errors=True)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from runtime.bytecode_cache import use_in_this_process
 from runtime.errors import RigError, ScenarioError
+from runtime.realtime_priority import DEFAULT_PRIORITY as DEFAULT_RT_PRIORITY
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -25,7 +26,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
                          progress=not args.quiet, lateral=args.lateral,
                          impairment=impairment_from_args(args), rate_scale=args.rate_scale,
                          vve=vve_from_args(args), deployment=args.deployment, allow_network=args.allow_network,
-                         lockstep_barrier=args.lockstep_barrier,
+                         lockstep_barrier=args.lockstep_barrier, rt_priority=args.rt_priority,
                          occlusion=None if args.occlusion is None else args.occlusion == "on",
                          sensor=args.sensor)
         return up(opts)
@@ -95,6 +96,16 @@ def _vru_trace(text: str) -> tuple[Path, tuple[float, float] | None]:
     """``FILE`` or ``FILE@X,Y`` (where the recording's first fix lands in the virtual world)."""
     path, sep, at = text.rpartition("@") if "@" in text else (text, "", "")
     return Path(path), (_floats(at, 2, "--vru-trace FILE@X,Y") if sep else None)
+
+
+def _rt_priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"--rt-priority takes 0 (off) or a SCHED_FIFO priority 1-99, got {text!r}")
+    return value
 
 
 def _rate_scale(text: str) -> int:
@@ -331,6 +342,10 @@ def _add_up_parser(sub) -> None:
                         "leaves loopback) or on the Zenoh control plane (as before; for comparison)")
     u.add_argument("--rate-scale", type=_rate_scale, default=1, metavar="N",
                    help="load test: send every periodic CAN frame and datagram N times per cycle (1-100)")
+    u.add_argument("--rt-priority", type=_rt_priority, default=DEFAULT_RT_PRIORITY, metavar="P",
+                   help="real time: run the ECU's, plant's, world's and CAN bus's loops at SCHED_FIFO priority P "
+                        f"(1-99, default {DEFAULT_RT_PRIORITY}; 0: the normal scheduler) where the system permits; "
+                        "the summary says what each got")
     _add_impairment_options(u)
     _add_vve_options(u)
     u.set_defaults(func=_cmd_up)

@@ -31,6 +31,7 @@ from runtime.fork_start import ForkedProcess, StartGate, fork_refusal, preload
 from runtime.free_ports import free_port
 from runtime.lockstep_barrier import RESEND_S, UdpBarrierServer, ZenohBarrierServer
 from runtime.output_dir import check_output_dir, make_output_dir
+from runtime.realtime_priority import DEFAULT_PRIORITY as DEFAULT_RT_PRIORITY
 from rig.deployment import Deployment, load_deployment
 from rig.process_table import CAN_BUS_MODULE, processes_for
 from rig.summary import build_summary, format_summary, safety_words
@@ -80,6 +81,7 @@ class UpOptions:
     sensor: str | None = None                           # overrides the scenario's [sensor] kind (ideal, lidar)
     impairment: dict = field(default_factory=dict)      # link -> ImpairmentSpec.to_dict()
     rate_scale: int = 1                                 # every periodic message sent this many times per cycle
+    rt_priority: int = DEFAULT_RT_PRIORITY              # real time: SCHED_FIFO priority of the loops with deadlines; 0 off
     vve: VveOptions | None = None                     # VVE mode: a recorded GNSS trace plays the car
     deployment: Path | None = None                      # --deployment FILE: processes on the lab's hosts
     allow_network: bool = False                         # --allow-network: a deployment may leave loopback
@@ -238,6 +240,7 @@ class Supervisor:
             self._spawn("canbus", CAN_BUS_MODULE, ["--host", host, "--port", "0", "--ready-file", str(ready),
                                                    "--report-file", str(self.run_dir / "canbus.json"),
                                                    "--run-dir", str(self.run_dir),
+                                                   "--rt-priority", str(o.rt_priority if o.realtime else 0),
                                                    *(["--allow-non-loopback"] if not is_loopback(host) else [])])
             deadline = time.monotonic() + 20
             while not ready.exists() or not ready.read_text().strip():
@@ -309,7 +312,8 @@ class Supervisor:
             if self.deployment.leaves_loopback else "",
             scenario=self.scenario.to_dict(), fmu_path=str(fmu),
             options={**self.opts.options, "impairment": self.opts.impairment,
-                     "rate_scale": self.opts.rate_scale, **({"vve": self.vve} if self.vve else {})})
+                     "rate_scale": self.opts.rate_scale,
+                     "rt_priority": self.opts.rt_priority if self.opts.realtime else 0, **({"vve": self.vve} if self.vve else {})})
         cfg.write(self.run_dir / "config.json")
         return cfg
 

@@ -27,6 +27,7 @@ from runtime.errors import RigError, RigTimeoutError
 from runtime.gc_pauses import freeze_long_lived
 from runtime.lockstep_barrier import UdpBarrierMember, ZenohBarrierMember
 from runtime.profiling import profiled
+from runtime.realtime_priority import raise_to_realtime, scheduling_report
 from runtime.run_config import RunConfig
 from runtime.scenario import Scenario
 
@@ -85,6 +86,7 @@ class RigProcess:
                              if cfg.lockstep_barrier.startswith("udp:") else ZenohBarrierMember(self.cp, self.name))
         self._last_op: str | None = None
         self._last_cmd: dict = {}
+        self._scheduling = "normal (SCHED_OTHER): lockstep" if cfg.time_mode == "lockstep" else ""
 
     # --- for subclasses -------------------------------------------------------------------------
     def step(self, frame: int, t_s: float, frames_elapsed: int) -> dict:
@@ -183,6 +185,7 @@ class RigProcess:
                 # after the last tick (lockstep: as the tick after it, so that it is merged last)
                 self._flush_records(None if self._barrier is None else self._last_tick + 1, final=True)
                 self.cp.put_json({"sent": self.sent, "records": self.records_published,
+                                  "scheduling": scheduling_report(self._scheduling),
                                   "clock": {**self.clock_stats.summary(), **self._step_cpu()}, **self.report()},
                                  "report", self.name)
                 self._health("stopped" if status == 0 else "error")
@@ -286,6 +289,9 @@ class RigProcess:
         return self._last_op
 
     def _run_realtime(self, t0_ns: int) -> None:
+        # the loop thread at real-time priority where permitted (runtime.realtime_priority)
+        self._scheduling = raise_to_realtime(int(self.cfg.options.get("rt_priority", 0)), self.name)
+        log.info("%s loop: %s", self.name, self._scheduling)
         rk = Ratekeeper(1.0 / self.dt_s, t0_ns)
         self.clock_stats = rk.stats
         last_health_frame = -1

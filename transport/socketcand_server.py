@@ -58,6 +58,7 @@ from typing import Any
 
 from runtime.gc_pauses import freeze_long_lived
 from runtime.profiling import profiled
+from runtime.realtime_priority import install_demotion, raise_to_realtime, scheduling_report
 from transport.can_bus_channel import BusChannel, BusClient, BusFrame, PeerIdentity
 from transport.can_bus_peers import _id_text, _short, forked_processes, identify_peer, rig_starter_pid, write_report
 from transport.can_bus_timing import DEFAULT_BITRATE_BPS, arbitration_key, can_frame_bit_count
@@ -105,7 +106,7 @@ class VirtualCanServer:
                  client_socket_sndbuf: int | None = DEFAULT_CLIENT_SOCKET_SNDBUF,
                  rawmode_holdoff_s: float = DEFAULT_RAWMODE_HOLDOFF_S,
                  busload_window_s: float = 1.0, run_dir: str | os.PathLike[str] | None = None,
-                 identify_peers: bool = True) -> None:
+                 identify_peers: bool = True, rt_priority: int = 0) -> None:
         if not allow_non_loopback:
             _check_loopback(host)
         if not 0 <= port <= 65535:
@@ -125,6 +126,8 @@ class VirtualCanServer:
         self.client_buffer_limit = int(client_buffer_limit)
         self.client_socket_sndbuf = client_socket_sndbuf
         self.rawmode_holdoff_s = float(rawmode_holdoff_s)
+        self.rt_priority = int(rt_priority)   # the bus thread's SCHED_FIFO priority; 0: normal
+        self.scheduling = ""
         self.busload_window_s = float(busload_window_s)
         self._bit_time_s = 1.0 / self.bitrate_bps
         self._lock = threading.Lock()
@@ -340,6 +343,7 @@ class VirtualCanServer:
                 "uptime_s": max(0.0, now - self._started_mono) if self._started_mono else 0.0,
                 "cpu_s": {"process": time.process_time(), **self._thread_cpu_s},
                 "identifies_peers": self.identify_peers and os.path.isdir("/proc/self/net"),
+                "bus_thread_scheduling": scheduling_report(self.scheduling) if self.scheduling else None,
             },
             "clients": entries,
             "strangers": strangers,
@@ -385,6 +389,9 @@ class VirtualCanServer:
 
     def _run(self) -> None:
         assert self._selector is not None
+        # real time: the bus keeps the ECU's and plant's deadlines too (runtime.realtime_priority)
+        self.scheduling = raise_to_realtime(self.rt_priority, "the CAN bus") if self.rt_priority else \
+            "normal (SCHED_OTHER)"
         try:
             next_cpu_sample = 0.0
             while not self._stopping.is_set():
@@ -822,6 +829,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--run-dir",
                         help="the run folder: a client started with --config RUN_DIR/config.json is "
                              "one of the rig's own, any other a stranger")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                        help="run the bus thread at SCHED_FIFO priority P where permitted (0: normal, the default)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
@@ -831,7 +840,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                   allow_non_loopback=args.allow_non_loopback,
                                   model_timing=args.model_timing,
                                   client_buffer_limit=args.client_buffer_limit,
-                                  run_dir=args.run_dir)
+                                  run_dir=args.run_dir, rt_priority=args.rt_priority)
     except ValueError as exc:
         parser.error(str(exc))
     if args.report_interval <= 0:
@@ -855,6 +864,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if args.rt_priority:
+        install_demotion()   # SIGXCPU comes to the main thread; the bus thread is the one at priority
     try:
         try:
             server.start()

@@ -13,7 +13,7 @@ from rig.summary.verdict import rig_problems, verdict_and_reason, vve_summary
 __all__ = ["build_summary", "format_summary", "can_bus_load", "safety_words"]
 
 
-def _timing(sup, sim_s: float, wall_total_s: float, reports: dict) -> dict:
+def _timing(sup, sim_s: float, wall_total_s: float, reports: dict, members: dict | None) -> dict:
     clocks = {n: r.get("clock", {}) for n, r in reports.items() if "clock" in r}
     return {
         "sim_time_s": round(sim_s, 3), "run_wall_time_s": round(sup.wall_s, 3),
@@ -34,6 +34,9 @@ def _timing(sup, sim_s: float, wall_total_s: float, reports: dict) -> dict:
         "run_cpu_per_frame_ms": ({n: round(1e3 * c / sup.frames_run, 3) for n, c in sup.run_cpu_s.items()}
                                  if getattr(sup, "run_cpu_s", None) and sup.frames_run else None),
         "clocks": clocks,
+        # real time: what each loop with a deadline ran at (runtime.realtime_priority)
+        "scheduling": {**{n: r["scheduling"] for n, r in reports.items() if r.get("scheduling")},
+                       **({"canbus": members["scheduling"]} if (members or {}).get("scheduling") else {})},
     }
 
 
@@ -97,7 +100,7 @@ def build_summary(sup, wall_total_s: float) -> dict:
         "sensor": _sensor(sup.scenario.sensor, reports),
         "crosswalks": world.get("crosswalks", []),
         "lateral": world.get("lateral", {}),
-        **_timing(sup, sim_s, wall_total_s, reports),
+        **_timing(sup, sim_s, wall_total_s, reports, members),
         "can_bus": sup.can_description,
         "can_bus_members": members,
         "deployment": _deployment(sup),

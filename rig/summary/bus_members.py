@@ -32,7 +32,8 @@ def bus_members(run_dir: Path) -> dict | None:
                                           "frames_to", "errors_total", "connected_s")}
                  for c in rep.get("strangers") or []]
     return {"final": bool(rep.get("final")), "own": sorted({c.get("name") for c in clients if c.get("own")}),
-            "strangers": strangers, "totals": rep.get("totals") or {}}
+            "strangers": strangers, "totals": rep.get("totals") or {},
+            "scheduling": (rep.get("server") or {}).get("bus_thread_scheduling")}
 
 
 def _frames(ids: dict | None) -> str:

@@ -129,6 +129,8 @@ def _tracking_and_time(s: dict) -> list[str]:
     misses = s.get("deadline_misses") or {}
     if misses:
         lines.append(" deadline misses: " + ", ".join(f"{n} {c}" for n, c in sorted(misses.items())))
+    if s.get("time_mode") == "realtime" and s.get("scheduling"):
+        lines.append(" scheduling: " + ", ".join(f"{n} {w}" for n, w in sorted(s["scheduling"].items())))
     return lines
 
 

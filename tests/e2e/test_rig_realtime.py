@@ -26,6 +26,13 @@ def test_realtime_run_completes_counts_deadlines_and_loses_nothing(runs_dir, rig
     assert "deadline misses:" in run.stdout
     # the logger yields a core to the processes with deadlines (recorder.main.REALTIME_NICE)
     assert s["recorder"]["nice"] == min(19, os.nice(0) + 10) and s["recorder"]["missing"] == {}
+    # the loops with deadlines at SCHED_FIFO where the kernel lets them (runtime.realtime_priority),
+    # else the summary says why; the same for all four
+    sched = s["scheduling"]
+    assert set(sched) == {"plant", "ecu", "world", "canbus"}, sched
+    assert len(set(sched.values())) == 1, sched
+    assert sched["ecu"] == "SCHED_FIFO 10" or sched["ecu"].startswith("normal (SCHED_OTHER): the kernel refused")
+    assert f"scheduling: canbus {sched['canbus']}" in run.stdout
 
 
 def test_impairment_acts_in_real_time_too(runs_dir, rig):

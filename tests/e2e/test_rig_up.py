@@ -49,6 +49,10 @@ def test_fars145_with_the_safety_filter_passes(fars145_safe):
     # the run phase's CPU per frame, every process and the supervisor, all threads (from /proc)
     assert set(s["run_cpu_per_frame_ms"]) >= {"supervisor", "recorder", "plant", "ecu", "world"}   # + canbus without vcan0
     assert all(v >= 0 for v in s["run_cpu_per_frame_ms"].values()) and s["run_cpu_per_frame_ms"]["ecu"] > 0
+    # lockstep has no deadlines: nothing asks for real-time priority (runtime.realtime_priority)
+    assert {s["scheduling"][p] for p in ("plant", "ecu", "world")} == {"normal (SCHED_OTHER): lockstep"}
+    assert s["scheduling"].get("canbus") in (None, "normal (SCHED_OTHER)")   # None on vcan0
+    assert "scheduling:" not in run.stdout
 
 
 def test_fars145_without_the_safety_filter_collides(fars145_unsafe):
