@@ -24,6 +24,7 @@ class _Process(RigProcess):
 
     def __init__(self):  # the loop alone: no control plane, no links
         self.dt_s, self.readers, self.stop_requested = 0.01, [], False
+        self.cfg = types.SimpleNamespace(options={"rt_priority": 0})   # the loop's shape, on the normal scheduler
         self.health_frames = []
 
     def _poll_cmd(self):
