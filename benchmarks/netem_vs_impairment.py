@@ -108,6 +108,7 @@ START_MARGIN_NS = 250_000_000      # t0 this far after both processes said they 
 TAIL_S = 0.25                      # frames run after the last send (plus D + 6 sigma), so nothing is in flight
 DEFAULT_BLOCK = 100                # lists per block; the two paths alternate block by block (same host load)
 CAP_FRAMES = 300                   # a starved guest gets 3 s more to finish the sends before the case stops
+STARVED_RETRIES = 2                # a block that hit its cap is measured again this many times at most
 
 # the tolerance (module docstring; docs/impairment.md, "Against the kernel's netem", explains each)
 NETEM_MEDIAN_TOL_MS = 0.5          # netem's own fixed delay: its hrtimer on the guest, in the median
@@ -221,9 +222,11 @@ def _run_world(run: dict) -> dict:
             if (list_id == run["count"] and not held and frame >= run["last_frame"]) or frame >= run["cap_frame"]:
                 break
         pending = sum(imp.pending() for imp in link.impairments.values())
+        capped = list_id < run["count"] or pending > 0
     finally:
         ep.shutdown()
     return {"sends": sends, "wire": [[seq, w - t0, f] for seq, w, f in ep.wire_ns], "pending_at_end": pending,
+            "capped": capped,
             "impairment": {k: v.stats() for k, v in link.impairments.items()},
             "lateness_ms": late, "frames_run": frames, "frames_skipped": rk.frame + 1 - len(late)}
 
@@ -262,7 +265,8 @@ def _run_ecu(run: dict) -> dict:
     finally:
         ep.shutdown()
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    return {"rows": rows, "lateness_ms": late, "frames_run": frames, "frames_skipped": rk.frame + 1 - len(late),
+    return {"rows": rows, "capped": len(rows) < run["count"], "lateness_ms": late, "frames_run": frames,
+            "frames_skipped": rk.frame + 1 - len(late),
             "clock_offset_drift_ns": realtime_offset_ns() - off0,
             "dropped": dict(link.errors), "foreign": ep.stats.foreign_dropped}
 
@@ -402,7 +406,7 @@ def inside(count: int, out: Path | None, orders: tuple[str, ...] = ORDERS, block
         return 2
     meta = {"kernel": os.uname().release, "tc": tc_version, "count": count, "block": block, "seed": SEED,
             "frame_ms": FRAME_NS / 1e6, "world_port": WORLD_PORT, "ecu_port": ECU_PORT,
-            "cpus": os.cpu_count(), "clock": str(time.get_clock_info("monotonic"))}
+            "cpus": os.cpu_count(), "clock": str(time.get_clock_info("monotonic")), "remeasured": []}
     print(f"inside: kernel {meta['kernel']}, {meta['cpus']} CPU, {tc_version}; netem, prio and u32 loaded; "
           f"{count} object lists per case, path and read order, in blocks of {block}, the paths alternating",
           flush=True)
@@ -421,18 +425,32 @@ def inside(count: int, out: Path | None, orders: tuple[str, ...] = ORDERS, block
                 _netem_on(tc, cmds)
             tail = delay_s + 6 * (jitter_s or 0.0) + TAIL_S
             last_frame = SENSOR_FRAMES * (n_lists - 1) + math.ceil(tail * 1e9 / FRAME_NS)
-            t0 = time.monotonic_ns() + START_MARGIN_NS
-            run = {"order": order, "case": name, "block": blk, "seed": SEED + 100 * ORDERS.index(order) + blk,
-                   "path": path, "delay_s": delay_s,
-                   "jitter_s": jitter_s, "count": n_lists, "t0_ns": t0, "last_frame": last_frame,
-                   "cap_frame": last_frame + CAP_FRAMES}
-            t_case = time.monotonic()
-            ecu.send(run)
-            world.send(run)
-            got = {"world": world.line(), "ecu": ecu.line()}
-            for role, r in got.items():
-                if not r.get("ok"):
-                    raise MeasurementError(f"{order}/{name}/{path}: the {role} process failed: {r.get('error')}")
+            for attempt in range(STARVED_RETRIES + 1):
+                t0 = time.monotonic_ns() + START_MARGIN_NS
+                run = {"order": order, "case": name, "block": blk, "seed": SEED + 100 * ORDERS.index(order) + blk,
+                       "path": path, "delay_s": delay_s,
+                       "jitter_s": jitter_s, "count": n_lists, "t0_ns": t0, "last_frame": last_frame,
+                       "cap_frame": last_frame + CAP_FRAMES}
+                t_case = time.monotonic()
+                ecu.send(run)
+                world.send(run)
+                got = {"world": world.line(), "ecu": ecu.line()}
+                for role, r in got.items():
+                    if not r.get("ok"):
+                        raise MeasurementError(f"{order}/{name}/{path}: the {role} process failed: {r.get('error')}")
+                starved = [role for role, r in got.items() if r.get("capped")]
+                if not starved or attempt == STARVED_RETRIES:
+                    break
+                # the guest (one host process) was starved past the case's cap: a measurement of the
+                # host's load, not of either path; that block is measured again and the report says so
+                meta["remeasured"].append({"order": order, "case": name, "block": blk, "path": path,
+                                           "starved": starved, "wall_s": round(time.monotonic() - t_case, 2)})
+                print(f"inside: {order:9s} {name:8s} block {blk + 1}/{len(sizes)} {path:5s} the guest was starved "
+                      f"({', '.join(starved)} stopped at the cap, {time.monotonic() - t_case:.1f} s): measured again",
+                      flush=True)
+                if cmds:   # the qdisc's counters start afresh with the block
+                    _netem_stats_and_off(tc)
+                    _netem_on(tc, cmds)
             qdisc = _netem_stats_and_off(tc) if cmds else ""
             runs.append({**run, "netem": ["tc " + " ".join(c) for c in cmds], "qdisc_stats": qdisc,
                          "world": got["world"], "ecu": got["ecu"]})
@@ -681,7 +699,10 @@ def format_report(an: dict) -> str:
     m = an["meta"]
     lines = [f"netem vs the rig's impairment: world -> ECU ObjectList at 20 Hz, 10 ms frames; UML kernel "
              f"{m['kernel']}, {m['cpus']} CPU, {m['count']} lists per case, path and order, "
-             f"{m['wall_s']:.0f} s inside the guest", "",
+             f"{m['wall_s']:.0f} s inside the guest"
+             + (f"; {len(m['remeasured'])} block(s) measured again after the guest was starved past the cap ("
+                + ", ".join(f"{r['order']} {r['case']} {r['path']}" for r in m["remeasured"]) + ")"
+                if m.get("remeasured") else ""), "",
              "| order | case | delay | path | n | mean | trimmed mean | p10 | median | p90 | p99 "
              "| KS netem/rig (1% crit.) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -73,6 +73,10 @@ def test_every_case_was_measured_on_both_paths_in_both_orders(measured):
     for c in measured["cases"]:
         for p in nvi.PATHS:
             assert c["paths"][p]["sent"] == COUNT, (c["order"], c["case"], p)
+    # a block the guest was starved through (one host process; a loaded CI machine starved one past
+    # its cap once: 78 of 80 sent) is measured again, and the report names it
+    for r in measured["meta"].get("remeasured", []):
+        assert r["starved"] and r["path"] in nvi.PATHS, r
 
 
 def test_both_ways_really_delay(measured):
