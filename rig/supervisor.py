@@ -240,7 +240,7 @@ class Supervisor:
             self._spawn("canbus", CAN_BUS_MODULE, ["--host", host, "--port", "0", "--ready-file", str(ready),
                                                    "--report-file", str(self.run_dir / "canbus.json"),
                                                    "--run-dir", str(self.run_dir),
-                                                   "--rt-priority", str(o.rt_priority if o.realtime else 0),
+                                                   "--rt-priority", str(self._rt_priority()),
                                                    *(["--allow-non-loopback"] if not is_loopback(host) else [])])
             deadline = time.monotonic() + 20
             while not ready.exists() or not ready.read_text().strip():
@@ -313,9 +313,13 @@ class Supervisor:
             scenario=self.scenario.to_dict(), fmu_path=str(fmu),
             options={**self.opts.options, "impairment": self.opts.impairment,
                      "rate_scale": self.opts.rate_scale,
-                     "rt_priority": self.opts.rt_priority if self.opts.realtime else 0, **({"vve": self.vve} if self.vve else {})})
+                     "rt_priority": self._rt_priority(), **({"vve": self.vve} if self.vve else {})})
         cfg.write(self.run_dir / "config.json")
         return cfg
+
+    def _rt_priority(self) -> int:
+        """The SCHED_FIFO priority the loops with deadlines ask for: real time only (lockstep has none)."""
+        return self.opts.rt_priority if self.opts.realtime else 0
 
     def _zenoh_host(self) -> str:
         host = self.deployment.supervisor.address

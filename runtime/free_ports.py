@@ -36,8 +36,12 @@ def chosen_range() -> tuple[int, int]:
     return max(1024, eph_low - _SPAN), eph_low
 
 
+def _socket(kind: int, host: str) -> socket.socket:
+    return socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind)
+
+
 def _bindable(port: int, kind: int, host: str) -> bool:
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind) as s:
+    with _socket(kind, host) as s:
         try:
             s.bind((host, port))
         except OSError:
@@ -46,8 +50,9 @@ def _bindable(port: int, kind: int, host: str) -> bool:
 
 
 def free_port(kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1") -> int:
-    """A port free on ``host`` (an address of this machine) now, outside the ephemeral range, that
-    this process has not handed out before."""
+    """A port free on ``host`` now, outside the ephemeral range, that this process has not handed
+    out before (``host`` an address of this machine; for another host's, a number that is free
+    here, which a bind there confirms or refuses with a clear message)."""
     low, high = chosen_range()
     with _lock:
         if high - low >= _TRIES:
@@ -57,7 +62,7 @@ def free_port(kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1") -> int:
                     _handed_out.append(port)
                     return port
         # a machine whose ephemeral range leaves no room below it: the kernel's choice
-        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind) as s:
+        with _socket(kind, host) as s:
             s.bind((host, 0))
             port = s.getsockname()[1]
         _handed_out.append(port)

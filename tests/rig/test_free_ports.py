@@ -12,7 +12,7 @@ from runtime.free_ports import chosen_range, ephemeral_range, free_port
 
 
 def test_ports_are_below_the_ephemeral_range_bindable_and_unique_within_a_process():
-    eph_low, eph_high = ephemeral_range()
+    eph_low = ephemeral_range()[0]
     low, high = chosen_range()
     assert high == eph_low and low < high
     ports = [free_port(kind) for _ in range(200) for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM)]
