@@ -61,7 +61,9 @@ def test_a_loop_thread_gets_fifo_and_one_that_never_sleeps_is_demoted():
             time.sleep(0.01)
         kept = os.sched_getscheduler(0)
         t = time.monotonic()
-        while time.monotonic() - t < 4 * RT_BUDGET_US / 1e6:   # a thread that never sleeps
+        # a thread that never sleeps, until the kernel's SIGXCPU has it demoted (or 50 budgets
+        # of wall time: a thread at SCHED_FIFO gets its CPU even beside busy loops)
+        while os.sched_getscheduler(0) == os.SCHED_FIFO and time.monotonic() - t < 50 * RT_BUDGET_US / 1e6:
             pass
         print(json.dumps({"words": words, "raised": raised, "kept": kept,
                           "after": os.sched_getscheduler(0), "report": scheduling_report(words)}))
