@@ -44,6 +44,7 @@ import json
 import logging
 import os
 import queue
+import re
 import signal
 import sys
 import time
@@ -60,6 +61,12 @@ from runtime.control_plane import ControlPlane, decode_records, key_source, open
 from runtime.gc_pauses import freeze_long_lived
 from runtime.profiling import profiled
 from runtime.run_config import RunConfig
+
+# A CAN record as the rig's processes write it (transport.can_codec.recorded_form, compact JSON):
+# its id and data lead, so its candump line needs no JSON parse (a parse per frame was a sixth of
+# the recorder's CPU). Any other spelling of the record is parsed.
+_CAN_RECORD_HEAD = re.compile(rb'\{\s*"frame_id"\s*:\s*(\d{1,9})\s*,\s*"data_hex"\s*:\s*"((?:[0-9a-fA-F]{2}){0,8})"')
+_CAN_DATA_HEX = re.compile(r"(?:[0-9a-fA-F]{2}){0,8}")
 
 log = logging.getLogger("recorder")
 
@@ -118,6 +125,7 @@ class McapRecorder:
         self.per_topic: Counter = Counter()
         self.per_source: Counter = Counter()
         self.bad_batches = 0
+        self.candump_unreadable = 0   # /can/ records without a frame id and data: in run.mcap, not in can.log
         self._can_channel = can_channel
         self._candump = open(run_dir / "can.log", "w", encoding="ascii")
         self.records_written = 0
@@ -260,17 +268,32 @@ class McapRecorder:
 
     def _candump_frame(self, t_ns: int, data: bytes) -> None:
         """One ``candump -L`` line (python-can's CanutilsLogWriter format), its timestamp the
-        wall-clock start plus the simulated time, in whole microseconds from integers (exact)."""
-        frame = json.loads(data)
+        wall-clock start plus the simulated time, in whole microseconds from integers (exact).
+        A record without a readable frame id and data is counted (the summary says so), not logged."""
+        head = _CAN_RECORD_HEAD.match(data)
+        try:
+            if head is not None:
+                frame_id, data_hex = int(head[1]), head[2].decode("ascii")
+            else:
+                frame = json.loads(data)
+                frame_id, data_hex = int(frame["frame_id"]), frame["data_hex"]
+                if not (isinstance(data_hex, str) and _CAN_DATA_HEX.fullmatch(data_hex)):
+                    raise ValueError(f"data_hex {data_hex!r} is not 0 to 8 bytes of hex")
+            if not 0 <= frame_id <= 0x1FFFFFFF:
+                raise ValueError(f"frame_id {frame_id} is no CAN identifier")
+        except (ValueError, KeyError, TypeError, OverflowError) as exc:
+            self.candump_unreadable += 1
+            if self.candump_unreadable == 1:
+                log.warning("a CAN record not in can.log (counted from now on): %s: %.80r", exc, data)
+            return
         sec, usec = divmod((self.wall_t0_ns + t_ns) // 1000, 1_000_000)
-        self._candump.write(f"({sec}.{usec:06d}) {self._can_channel} {int(frame['frame_id']):03X}#"
-                            f"{frame['data_hex'].upper()} R\n")
+        self._candump.write(f"({sec}.{usec:06d}) {self._can_channel} {frame_id:03X}#{data_hex.upper()} R\n")
 
     def report(self) -> dict:
         """What the recorder tells the supervisor (the summary's ``recorder``)."""
         fox = Counter({t: n for t, n in self.per_topic.items() if t.startswith("/foxglove/")})
         return {"per_topic": dict(self.per_topic), "per_source": dict(self.per_source),
-                "bad_batches": self.bad_batches, "wall_t0_ns": self.wall_t0_ns,
+                "bad_batches": self.bad_batches, "candump_unreadable": self.candump_unreadable, "wall_t0_ns": self.wall_t0_ns,
                 "records_in": self.records_in, "records_written": self.records_written,
                 "queue_peak_batches": self.queue_peak_batches, "memory_trims": self.memory_trims,
                 "batches_merged_early": self.batches_merged_early,

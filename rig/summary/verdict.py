@@ -28,6 +28,11 @@ def rig_problems(sup, reports: dict, recorder: dict | None) -> tuple[list[str], 
                             f"(recorder.recovery.recover_messages) recovers {known}")
     elif recorder and recorder.get("missing"):
         problems.append(f"records missing from run.mcap: {recorder['missing']}")
+    if recorder and recorder.get("bad_batches"):
+        problems.append(f"the recorder dropped {recorder['bad_batches']} malformed record batches")
+    if recorder and recorder.get("candump_unreadable"):
+        problems.append(f"{recorder['candump_unreadable']} CAN records without a readable frame id and data: "
+                        f"in run.mcap, not in can.log")
     return problems, recovery
 
 

@@ -4,7 +4,7 @@ import json
 import can
 from mcap.reader import make_reader
 
-from runtime.control_plane import encode_records
+from runtime.control_plane import encode_json, encode_records
 from recorder.main import McapRecorder
 from transport.can_codec import VehicleCanCodec
 
@@ -115,3 +115,28 @@ def test_a_quiet_process_holds_the_merge_back_only_for_its_window(tmp_path):
     rec.close()                    # the rest, in tick order
     assert rec.records_written == window + 10
     assert [t for _, t in _file_order(tmp_path / "run.mcap")] == [k * 10_000_000 for k in range(window + 10)]
+
+
+def test_a_can_record_in_any_json_spelling_reaches_candump_and_an_unreadable_one_is_counted(tmp_path):
+    """The rig's own compact records take the fast path, any other spelling of the same record the
+    JSON parse; the candump lines are the same. One without a frame id or data is counted (and is
+    still in run.mcap), never a crash."""
+    codec = VehicleCanCodec()
+    rec = McapRecorder(tmp_path, can_channel="vcan0")
+    msg = codec.encode("SteeringCommand", {"SteerAngleCmd": 0.02, "CmdValid": 1, "SafetyFilterActive": 0})
+    form = codec.recorded_form(codec.decode(msg))
+    spellings = [encode_json(form), json.dumps(form).encode(), json.dumps(form, indent=2).encode(),
+                 json.dumps({k: form[k] for k in reversed(list(form))}).encode()]
+    bad = [b"not json", b"[1, 2]", json.dumps({"frame_id": 257}).encode(),
+           json.dumps({"frame_id": 257, "data_hex": "xyz"}).encode(),
+           json.dumps({"frame_id": -1, "data_hex": "00"}).encode(),
+           b'{"frame_id":999999999,"data_hex":"00"}']
+    rec.add_batch("ecu", encode_records([("/can/SteeringCommand", k * 10_000_000, d)
+                                         for k, d in enumerate(spellings + bad)]))
+    rec.close()
+    assert rec.candump_unreadable == len(bad) and rec.report()["candump_unreadable"] == len(bad)
+    assert rec.per_topic["/can/SteeringCommand"] == len(spellings) + len(bad)
+    lines = (tmp_path / "can.log").read_text().splitlines()
+    assert len(lines) == len(spellings)
+    assert {line.split(" ", 1)[1] for line in lines} == {f"vcan0 101#{bytes(msg.data).hex().upper()} R"}
+    assert [bytes(m.data) for m in can.CanutilsLogReader(tmp_path / "can.log")] == [bytes(msg.data)] * len(spellings)
