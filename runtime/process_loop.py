@@ -107,8 +107,9 @@ class RigProcess:
     def count_sent(self, name: str, n: int = 1) -> None:
         self.sent[name] = self.sent.get(name, 0) + n
 
-    def record(self, topic: str, t_ns: int, data: dict) -> None:
-        self._records.append((topic, t_ns, encode_json(data)))
+    def record(self, topic: str, t_ns: int, data: dict | bytes) -> None:
+        """One record: a JSON-ready dict, or its JSON already encoded (``encode_json``'s bytes)."""
+        self._records.append((topic, t_ns, data if type(data) is bytes else encode_json(data)))
 
     # --- the loop ---------------------------------------------------------------------------------
     def _flush_records(self, tick: int | None = None, final: bool = False) -> None:

@@ -425,6 +425,30 @@ class VehicleCanCodec:
             "signals": dict(decoded.signals),
         }
 
+    def recorded_json(self, msg: can.Message) -> bytes | None:
+        """``recorded_form(decode(msg))`` as the compact JSON ``runtime.control_plane.encode_json``
+        makes of it, byte for byte, for a frame this codec has just encoded (its sender records
+        it): the signals unpacked and written straight, without the receiver's checks or a JSON
+        encoder (two thirds of recording a sent frame). None for a message cantools packs, or a
+        value that is not a plain int or float (the caller then records the decoded form)."""
+        spec = self._by_id.get(msg.arbitration_id)
+        if spec is None or spec.packing is None:
+            return None
+        data = bytes(msg.data)
+        parts = []
+        for name, value in _unpacked_signals(spec.packing, data).items():
+            kind = type(value)
+            if kind is float:
+                if not math.isfinite(value):
+                    return None
+                parts.append(f'"{name}":{float.__repr__(value)}')
+            elif kind is int:
+                parts.append(f'"{name}":{int.__repr__(value)}')
+            else:
+                return None
+        return (f'{{"frame_id":{spec.frame_id},"data_hex":"{data.hex()}","alive_counter":{data[1] & 0x0F},'
+                f'"crc":{data[0]},"signals":{{{",".join(parts)}}}}}').encode()
+
     def json_schema(self, name: str | int) -> dict[str, Any]:
         """JSON Schema (draft 2020-12) of ``recorded_form`` for one message."""
         spec = self._spec(name)

@@ -27,7 +27,7 @@ from transport.udp_link import UdpEndpoint
 
 log = logging.getLogger(__name__)
 
-Recorder = Callable[[str, int, dict], None]
+Recorder = Callable[[str, int, "dict | bytes"], None]   # topic, time, the record (or its JSON, encoded)
 Impairments = dict[str, LinkImpairment]  # link name ("ecu-plant", ...) -> its impairment
 MESSAGE_LINK = {m: link for link, msgs in LINK_MESSAGES.items() for m in msgs}
 CAN_MAX_COUNTER_JUMP = 3     # up to two lost frames in a row still count as OK (with lost frames)
@@ -260,7 +260,9 @@ class CanLinkEnd(LinkEnd):
         else:
             self.bus.send(msg)
         self._sent[name] = self._sent.get(name, 0) + 1
-        self._record(f"/can/{name}", t_ns, self.codec.recorded_form(self.codec.decode(msg)))
+        # the frame as its receiver decodes it, straight to its JSON where the codec can
+        form = self.codec.recorded_json(msg)
+        self._record(f"/can/{name}", t_ns, form if form is not None else self.codec.recorded_form(self.codec.decode(msg)))
 
     def poll(self, timeout: float) -> bool:
         msg = self.bus.recv(timeout)

@@ -95,3 +95,18 @@ def test_a_batch_longer_than_the_clients_read_arrives_whole_and_quietly(caplog):
         finally:
             tx_bus.shutdown()
             rx_bus.shutdown()
+
+
+def test_the_batched_send_command_is_python_cans_own_for_every_frame_shape():
+    """What the rig writes for a node's frames in one go is, frame by frame, the command python-can's
+    socketcand client writes (so a real socketcand reads it the same)."""
+    import random
+    from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
+    from transport.can_bus import socketcand_send_command
+    rnd = random.Random(7)
+    for _ in range(3000):
+        extended = rnd.random() < 0.3
+        can_id = rnd.randrange(1 << 29) if extended else rnd.randrange(1 << 11)
+        data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(9)))
+        msg = can.Message(arbitration_id=can_id, is_extended_id=extended, data=data)
+        assert socketcand_send_command(msg) == convert_can_message_to_ascii_message(msg), msg

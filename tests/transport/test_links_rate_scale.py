@@ -1,9 +1,12 @@
 """--rate-scale N: each periodic message goes on the wire N times per cycle, each a new frame."""
 from __future__ import annotations
 
+import json
+
 import can
 import pytest
 
+from runtime.control_plane import encode_json
 from transport.can_codec import VehicleCanCodec
 from transport.links import CanLinkEnd
 from transport.can_bus_timing import can_frame_bit_bounds, can_frame_bit_count
@@ -52,8 +55,12 @@ def test_the_records_of_copies_are_what_decoding_each_frame_gives():
             tx.send("VehiclePosition", {"PosX": 1.5 * k, "PosY": -2.0}, k * 10_000_000)
             tx.send("WheelSpeeds", {"WheelSpeedFront": 3.0, "WheelSpeedRear": 3.0 + k}, k * 10_000_000)
         assert len(records) == 30
-        for topic, _t, form in records:
+        # the sender writes each record's JSON straight (VehicleCanCodec.recorded_json): byte for
+        # byte what encoding the receiver's decoded form gives
+        assert all(type(encoded) is bytes for _t, _k, encoded in records)
+        records = [(topic, t, json.loads(encoded), encoded) for topic, t, encoded in records]
+        for topic, _t, form, encoded in records:
             msg = can.Message(arbitration_id=form["frame_id"], data=bytes.fromhex(form["data_hex"]),
                               is_extended_id=False)
-            assert form == codec.recorded_form(codec.decode(msg)), topic
-        assert [f["alive_counter"] for t, _, f in records if t == "/can/WheelSpeeds"] == list(range(15))
+            assert encoded == encode_json(codec.recorded_form(codec.decode(msg))), topic
+        assert [f["alive_counter"] for t, _, f, _e in records if t == "/can/WheelSpeeds"] == list(range(15))
