@@ -7,6 +7,7 @@ its path and stops at the path's end.
 """
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -17,6 +18,10 @@ from runtime.scenario import ActorSpec
 class Polyline:
     """Arc-length parametrised polyline: position and heading at a distance along it."""
 
+    # Up to this many segments :meth:`project_signed` loops in plain floats: a few microseconds, where
+    # numpy's per-call overhead on tiny arrays is ~15 us (the world projects the ego every tick).
+    SCALAR_MAX_SEGMENTS = 32
+
     def __init__(self, points) -> None:
         self.p = np.asarray(points, dtype=float)
         seg = np.diff(self.p, axis=0)
@@ -24,9 +29,30 @@ class Polyline:
         self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])
         self.heading = np.arctan2(seg[:, 1], seg[:, 0])
         self.length_m = float(self.s[-1])
+        # The same values as Python floats for the scalar paths, which compute what the array code
+        # does with the same operations in the same order. They divide by the segment lengths, so a
+        # polyline with a zero-length segment (a recorded trace may repeat a point) keeps the array
+        # code, whose 0/0 gives NaN where plain floats would raise.
+        self._scalar = bool(np.all(self.seg_len * self.seg_len > 0.0))
+        self._s = self.s.tolist()
+        self._seg_len = self.seg_len.tolist()
+        self._heading = self.heading.tolist()
+        pts = self.p.tolist()
+        # per segment: start (ax, ay), vector to its end (abx, aby), squared length
+        self._segs = [(ax, ay, bx - ax, by - ay, ln * ln)
+                      for (ax, ay), (bx, by), ln in zip(pts[:-1], pts[1:], self._seg_len)]
 
     def at(self, s_m: float) -> tuple[float, float, float]:
         s_m = min(max(s_m, 0.0), self.length_m)
+        if not self._scalar:
+            return self._at_array(s_m)
+        # bisect_right is searchsorted(side="right") on the sorted arc lengths
+        i = min(bisect.bisect_right(self._s, s_m) - 1, len(self._seg_len) - 1)
+        f = (s_m - self._s[i]) / self._seg_len[i]
+        ax, ay, abx, aby, _ = self._segs[i]
+        return float(ax + f * abx), float(ay + f * aby), self._heading[i]
+
+    def _at_array(self, s_m: float) -> tuple[float, float, float]:
         i = int(min(np.searchsorted(self.s, s_m, side="right") - 1, len(self.seg_len) - 1))
         f = (s_m - self.s[i]) / self.seg_len[i]
         x, y = self.p[i] + f * (self.p[i + 1] - self.p[i])
@@ -38,6 +64,26 @@ class Polyline:
 
     def project_signed(self, x: float, y: float) -> tuple[float, float]:
         """(arc length of the closest point, signed distance to it: left of the direction positive)."""
+        if not self._scalar or len(self._segs) > self.SCALAR_MAX_SEGMENTS:
+            return self._project_signed_array(x, y)
+        # the array code below, one segment at a time: the first closest segment wins (argmin),
+        # and a NaN distance is taken at once (argmin returns the first NaN)
+        best_i, best_t, best_d2 = 0, 0.0, math.inf
+        for i, (ax, ay, abx, aby, len2) in enumerate(self._segs):
+            t = ((x - ax) * abx + (y - ay) * aby) / len2
+            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)   # np.clip (NaN stays NaN)
+            dx, dy = ax + t * abx - x, ay + t * aby - y
+            d2 = dx * dx + dy * dy
+            if d2 < best_d2 or i == 0 or d2 != d2:
+                best_i, best_t, best_d2 = i, t, d2
+                if d2 != d2:
+                    break
+        ax, ay, abx, aby, _ = self._segs[best_i]
+        side = abx * (y - ay) - aby * (x - ax)
+        return (float(self._s[best_i] + best_t * self._seg_len[best_i]),
+                float(math.copysign(math.sqrt(best_d2), side)))
+
+    def _project_signed_array(self, x: float, y: float) -> tuple[float, float]:
         a, b = self.p[:-1], self.p[1:]
         ab = b - a
         t = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]) / self.seg_len ** 2, 0.0, 1.0)
@@ -163,7 +209,12 @@ class RecordedActor(ScriptedActor):
             self.speed_mps = float(self.seg_speed[i]) if self.tau_s < self.t_rec[-1] else 0.0
 
     def pose(self) -> tuple[float, float, float]:
-        tau = min(max(self.tau_s, self.t_rec[0]), self.t_rec[-1])
+        if self._pose_at != self.tau_s:   # the pose of the current tau_s, once (see ScriptedActor.pose)
+            self._pose, self._pose_at = self._pose_of(self.tau_s), self.tau_s
+        return self._pose
+
+    def _pose_of(self, tau_s: float) -> tuple[float, float, float]:
+        tau = min(max(tau_s, self.t_rec[0]), self.t_rec[-1])
         i = min(int(np.searchsorted(self.t_rec, tau, side="right")) - 1, len(self.seg_yaw) - 1)
         f = (tau - self.t_rec[i]) / (self.t_rec[i + 1] - self.t_rec[i])
         x, y = self.xy[i] + f * (self.xy[i + 1] - self.xy[i])

@@ -34,7 +34,7 @@ reference footprint against N others with numpy, for the 100-actor, 100 Hz world
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -65,16 +65,29 @@ class Footprint:
     yaw_rad: float
     length_m: float
     width_m: float
+    # cos and sin of the yaw, once: every scalar kernel below needs them, several times a tick
+    _cos: float = field(init=False, repr=False, compare=False)
+    _sin: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        for name in ("x_m", "y_m", "yaw_rad", "length_m", "width_m"):
-            value = float(getattr(self, name))
-            if not math.isfinite(value):
-                raise ValueError(f"Footprint.{name} must be finite, got {value!r}")
-            object.__setattr__(self, name, value)
-        if self.length_m <= 0.0 or self.width_m <= 0.0:
+        x, y, yaw, length, width = self.x_m, self.y_m, self.yaw_rad, self.length_m, self.width_m
+        isfinite = math.isfinite
+        # the common case (five finite floats, several footprints a tick) in one test; anything
+        # else (ints, numpy scalars, inf, ...) is converted and checked field by field
+        if not (type(x) is float and type(y) is float and type(yaw) is float and type(length) is float
+                and type(width) is float and isfinite(x) and isfinite(y) and isfinite(yaw)
+                and isfinite(length) and isfinite(width)):
+            for name in ("x_m", "y_m", "yaw_rad", "length_m", "width_m"):
+                value = float(getattr(self, name))
+                if not isfinite(value):
+                    raise ValueError(f"Footprint.{name} must be finite, got {value!r}")
+                object.__setattr__(self, name, value)
+            x, y, yaw, length, width = self.x_m, self.y_m, self.yaw_rad, self.length_m, self.width_m
+        if length <= 0.0 or width <= 0.0:
             raise ValueError(f"Footprint length_m and width_m must be > 0, got "
-                             f"{self.length_m!r} x {self.width_m!r}")
+                             f"{length!r} x {width!r}")
+        object.__setattr__(self, "_cos", math.cos(yaw))
+        object.__setattr__(self, "_sin", math.sin(yaw))
 
     def corners(self) -> np.ndarray:
         """Corners, shape (4, 2), counter-clockwise: front-left, rear-left, rear-right, front-right."""
@@ -90,7 +103,7 @@ class Footprint:
     def contains(self, x_m: float, y_m: float) -> bool:
         """Whether the point is inside (or on the edge of) the rectangle."""
         dx, dy = x_m - self.x_m, y_m - self.y_m
-        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        c, s = self._cos, self._sin
         return abs(c * dx + s * dy) <= 0.5 * self.length_m + 1e-9 and abs(-s * dx + c * dy) <= 0.5 * self.width_m + 1e-9
 
     def translated(self, dx_m: float, dy_m: float) -> "Footprint":
@@ -124,7 +137,7 @@ def point_segment_distance(p, a, b):
 # --- scalar kernels (plain math: much faster than numpy for a single pair) ---------------------
 
 def _corners(f: Footprint) -> list[tuple[float, float]]:
-    c, s = math.cos(f.yaw_rad), math.sin(f.yaw_rad)
+    c, s = f._cos, f._sin
     hl, hw = 0.5 * f.length_m, 0.5 * f.width_m
     lx, ly = hl * c, hl * s          # half length along the heading
     wx, wy = -hw * s, hw * c         # half width to the left
@@ -133,35 +146,21 @@ def _corners(f: Footprint) -> list[tuple[float, float]]:
             (x - lx - wx, y - ly - wy), (x + lx - wx, y + ly - wy)]
 
 
-def _axes(f: Footprint) -> tuple[tuple[float, float], tuple[float, float]]:
-    c, s = math.cos(f.yaw_rad), math.sin(f.yaw_rad)
-    return (c, s), (-s, c)
+# The kernels below are called several times per VRU per 10 ms tick: the projected half-extent
+# r(u) = l/2 |u . e_1| + w/2 |u . e_2| is written out in them (not a helper call per axis), with the
+# same operations in the same order, so the results are the same to the bit.
 
-
-def _half_extent(f: Footprint, e1, e2, ux: float, uy: float) -> float:
-    return (0.5 * f.length_m * abs(ux * e1[0] + uy * e1[1])
-            + 0.5 * f.width_m * abs(ux * e2[0] + uy * e2[1]))
-
-
-def _sat_terms(a: Footprint, b: Footprint):
+def _sat_terms(a: Footprint, b: Footprint) -> list[tuple[float, float, float, float]]:
     """Per SAT axis: (ux, uy, centre offset a-b projected, summed half-extents)."""
-    a1, a2 = _axes(a)
-    b1, b2 = _axes(b)
+    ca, sa, cb, sb = a._cos, a._sin, b._cos, b._sin
+    nsa, nsb = -sa, -sb               # e_2 = (-s, c)
+    hla, hwa = 0.5 * a.length_m, 0.5 * a.width_m
+    hlb, hwb = 0.5 * b.length_m, 0.5 * b.width_m
     dx, dy = a.x_m - b.x_m, a.y_m - b.y_m
-    out = []
-    for ux, uy in (a1, a2, b1, b2):
-        out.append((ux, uy, dx * ux + dy * uy,
-                    _half_extent(a, a1, a2, ux, uy) + _half_extent(b, b1, b2, ux, uy)))
-    return out
-
-
-def _psd(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
-    abx, aby = bx - ax, by - ay
-    apx, apy = px - ax, py - ay
-    denom = abx * abx + aby * aby
-    t = (apx * abx + apy * aby) / denom if denom > 0.0 else 0.0
-    t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-    return math.hypot(apx - t * abx, apy - t * aby)
+    return [(ux, uy, dx * ux + dy * uy,
+             (hla * abs(ux * ca + uy * sa) + hwa * abs(ux * nsa + uy * ca))
+             + (hlb * abs(ux * cb + uy * sb) + hwb * abs(ux * nsb + uy * cb)))
+            for ux, uy in ((ca, sa), (nsa, ca), (cb, sb), (nsb, cb))]
 
 
 def footprints_intersect(a: Footprint, b: Footprint) -> bool:
@@ -174,17 +173,33 @@ def footprints_intersect(a: Footprint, b: Footprint) -> bool:
 
 def footprint_distance_m(a: Footprint, b: Footprint) -> float:
     """Exact minimum Euclidean distance between the rectangles, 0.0 if they touch or overlap."""
-    gap = max(abs(s) - r for _, _, s, r in _sat_terms(a, b))
+    return _distance_m(a, b, _sat_terms(a, b))
+
+
+def _distance_m(a: Footprint, b: Footprint, terms) -> float:
+    """:func:`footprint_distance_m` given ``terms`` = ``_sat_terms(a, b)`` (the metrics reuse them)."""
+    (_, _, s0, r0), (_, _, s1, r1), (_, _, s2, r2), (_, _, s3, r3) = terms
+    gap = max(abs(s0) - r0, abs(s1) - r1, abs(s2) - r2, abs(s3) - r3)
     if gap <= 0.0:
         return 0.0
+    hypot = math.hypot
     ca, cb = _corners(a), _corners(b)
     best = math.inf
     for p, poly in ((ca, cb), (cb, ca)):
+        # each edge a -> b of the polygon as (ax, ay, abx, aby, |ab|^2), once for its 4 vertices
+        edges = []
+        for i in range(4):
+            ax, ay = poly[i]
+            bx, by = poly[(i + 1) % 4]
+            abx, aby = bx - ax, by - ay
+            edges.append((ax, ay, abx, aby, abx * abx + aby * aby))
         for px, py in p:
-            for i in range(4):
-                ax, ay = poly[i]
-                bx, by = poly[(i + 1) % 4]
-                d = _psd(px, py, ax, ay, bx, by)
+            for ax, ay, abx, aby, denom in edges:
+                # point-segment distance, written out (32 of them per call)
+                apx, apy = px - ax, py - ay
+                t = (apx * abx + apy * aby) / denom if denom > 0.0 else 0.0
+                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                d = hypot(apx - t * abx, apy - t * aby)
                 if d < best:
                     best = d
     return max(best, gap)
@@ -239,10 +254,14 @@ def time_to_collision_s(a: Footprint, va_xy, b: Footprint, vb_xy,
     horizon_s = _check_horizon(horizon_s)
     vax, vay = _check_velocity(va_xy, "va_xy")
     vbx, vby = _check_velocity(vb_xy, "vb_xy")
-    rvx, rvy = vax - vbx, vay - vby
+    return _collision_sweep_s(_sat_terms(a, b), vax - vbx, vay - vby, horizon_s)
+
+
+def _collision_sweep_s(terms, rvx: float, rvy: float, horizon_s: float) -> float:
+    """:func:`time_to_collision_s` on checked inputs: ``terms`` = ``_sat_terms(a, b)``, ``(rvx, rvy)``
+    the velocity of ``a`` relative to ``b``."""
     # |s + w t| <= R  <=>  -R - s <= w t <= R - s
-    return _sweep(((rvx * ux + rvy * uy, -r - s, r - s) for ux, uy, s, r in _sat_terms(a, b)),
-                  horizon_s)
+    return _sweep([(rvx * ux + rvy * uy, -r - s, r - s) for ux, uy, s, r in terms], horizon_s)
 
 
 def _convex_ccw(vertices) -> np.ndarray:
@@ -267,14 +286,16 @@ def _polygon_normals(poly: np.ndarray) -> tuple[tuple[float, float], ...]:
 
 def _polygon_sweep(f: Footprint, vx: float, vy: float, verts, normals, horizon_s: float) -> float:
     """Swept SAT of a translating footprint against a static convex polygon (validated inputs)."""
-    e1, e2 = _axes(f)
+    c, s = f._cos, f._sin
+    ns = -s                                   # e_2 = (-s, c)
+    hl, hw = 0.5 * f.length_m, 0.5 * f.width_m
     terms = []
-    for ux, uy in (e1, e2, *normals):
+    for ux, uy in ((c, s), (ns, c), *normals):
         proj = [x * ux + y * uy for x, y in verts]
-        c = f.x_m * ux + f.y_m * uy
-        r = _half_extent(f, e1, e2, ux, uy)
-        # [c - r + w t, c + r + w t] overlaps [min(proj), max(proj)]
-        terms.append((vx * ux + vy * uy, min(proj) - c - r, max(proj) - c + r))
+        cu = f.x_m * ux + f.y_m * uy
+        r = hl * abs(ux * c + uy * s) + hw * abs(ux * ns + uy * c)
+        # [cu - r + w t, cu + r + w t] overlaps [min(proj), max(proj)]
+        terms.append((vx * ux + vy * uy, min(proj) - cu - r, max(proj) - cu + r))
     return _sweep(terms, horizon_s)
 
 
@@ -296,21 +317,6 @@ def _ray_box(qx, qy, ux, uy, hx, hy, horizon_s) -> float:
     return _sweep(((ux, -hx - qx, hx - qx), (uy, -hy - qy, hy - qy)), horizon_s)
 
 
-def _ray_circle(qx, qy, ux, uy, cx, cy, r, horizon_s) -> float:
-    dx, dy = qx - cx, qy - cy
-    c = dx * dx + dy * dy - r * r
-    if c <= 0.0:
-        return 0.0
-    a = ux * ux + uy * uy
-    b = 2.0 * (dx * ux + dy * uy)
-    disc = b * b - 4.0 * a * c
-    if a == 0.0 or disc < 0.0 or b >= 0.0:  # b >= 0 with c > 0: moving away, both roots <= 0
-        return math.inf
-    # numerically stable smaller root of a t^2 + b t + c
-    t = 2.0 * c / (-b + math.sqrt(disc))
-    return t if t <= horizon_s else math.inf
-
-
 def time_to_reach_disc_s(f: Footprint, v_xy, centre_xy, radius_m: float,
                          horizon_s: float = math.inf) -> float:
     """First time the footprint, translating at ``v_xy``, comes within ``radius_m`` of ``centre_xy``.
@@ -324,15 +330,39 @@ def time_to_reach_disc_s(f: Footprint, v_xy, centre_xy, radius_m: float,
     radius_m = float(radius_m)
     if not (radius_m > 0.0 and math.isfinite(radius_m)):
         raise ValueError(f"radius_m must be finite and > 0, got {radius_m!r}")
-    (c, s), _ = _axes(f)
-    dx, dy = float(centre_xy[0]) - f.x_m, float(centre_xy[1]) - f.y_m
+    return _disc_sweep_s(f, vx, vy, float(centre_xy[0]), float(centre_xy[1]), radius_m, horizon_s)
+
+
+def _disc_sweep_s(f: Footprint, vx: float, vy: float, cx: float, cy: float, radius_m: float,
+                  horizon_s: float) -> float:
+    """:func:`time_to_reach_disc_s` on checked inputs (floats; the radius finite and > 0)."""
+    c, s = f._cos, f._sin
+    dx, dy = cx - f.x_m, cy - f.y_m
     qx, qy = c * dx + s * dy, -s * dx + c * dy      # disc centre in the footprint frame
     ux, uy = -(c * vx + s * vy), -(-s * vx + c * vy)  # its velocity relative to the footprint
     hl, hw = 0.5 * f.length_m, 0.5 * f.width_m
-    best = min(_ray_box(qx, qy, ux, uy, hl + radius_m, hw, horizon_s),
-               _ray_box(qx, qy, ux, uy, hl, hw + radius_m, horizon_s))
+    best = _ray_box(qx, qy, ux, uy, hl + radius_m, hw, horizon_s)
+    t = _ray_box(qx, qy, ux, uy, hl, hw + radius_m, horizon_s)
+    if t < best:          # min(best, t)
+        best = t
+    if best == 0.0:       # already touching: no time is below 0, the corner circles cannot change it
+        return best
+    # rays against the four corner circles: the smaller root of a t^2 + b t + c, c > 0 outside
+    r2 = radius_m * radius_m
+    a = ux * ux + uy * uy
     for kx, ky in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)):
-        best = min(best, _ray_circle(qx, qy, ux, uy, kx, ky, radius_m, horizon_s))
+        ex, ey = qx - kx, qy - ky
+        cc = ex * ex + ey * ey - r2
+        if cc <= 0.0:
+            return 0.0    # inside this circle: 0.0, the least possible time
+        b = 2.0 * (ex * ux + ey * uy)
+        disc = b * b - 4.0 * a * cc
+        if a == 0.0 or disc < 0.0 or b >= 0.0:  # b >= 0 with c > 0: moving away, both roots <= 0
+            continue      # inf: does not lower best
+        # numerically stable smaller root
+        t = 2.0 * cc / (-b + math.sqrt(disc))
+        if t <= horizon_s and t < best:
+            best = t
     return best
 
 

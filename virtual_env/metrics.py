@@ -48,12 +48,13 @@ from typing import Iterable, Union
 from virtual_env.geometry import (
     Footprint,
     _check_velocity,
+    _collision_sweep_s,
     _convex_ccw,
+    _disc_sweep_s,
+    _distance_m,
     _polygon_normals,
     _polygon_sweep,
-    footprint_distance_m,
-    time_to_collision_s,
-    time_to_reach_disc_s,
+    _sat_terms,
 )
 
 __all__ = ["DiscZone", "PolygonZone", "ConflictZone", "time_to_zone_s", "TTZ_RED_S", "TTZ_ORANGE_S", "TTZ_BLUE_S",
@@ -84,7 +85,8 @@ class DiscZone:
             raise ValueError(f"DiscZone.radius_m must be > 0, got {self.radius_m!r}")
 
     def _first_contact_s(self, f: Footprint, vx: float, vy: float, horizon_s: float) -> float:
-        return time_to_reach_disc_s(f, (vx, vy), (self.x_m, self.y_m), self.radius_m, horizon_s)
+        # the radius was checked when the zone was made; vx, vy and horizon_s by the callers
+        return _disc_sweep_s(f, vx, vy, self.x_m, self.y_m, self.radius_m, horizon_s)
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,11 @@ def time_to_zone_s(zone: ConflictZone, f: Footprint, v_xy, stopped_speed_mps: fl
     """TTZ of a road user: 0 touching the zone, inf if stopped or not heading into it, else the time
     until its footprint, translating at ``v_xy``, first touches the zone."""
     vx, vy = _check_velocity(v_xy, "v_xy")
+    return _ttz_s(zone, f, vx, vy, stopped_speed_mps)
+
+
+def _ttz_s(zone: ConflictZone, f: Footprint, vx: float, vy: float, stopped_speed_mps: float) -> float:
+    """:func:`time_to_zone_s` with a checked velocity."""
     if zone._first_contact_s(f, 0.0, 0.0, 0.0) == 0.0:
         return 0.0
     if math.hypot(vx, vy) <= stopped_speed_mps:
@@ -164,6 +171,7 @@ class VruMetrics:
         self.ticks = 0
         self.t_first_s: float | None = None
         self._prev: tuple[float, Footprint, Footprint] | None = None
+        self._prev_terms: list | None = None   # _sat_terms of the previous tick's two footprints
         self._prev_vru_in_zone: bool | None = None
         self.min_distance_m = math.inf
         self.min_distance_t_s: float | None = None
@@ -191,20 +199,28 @@ class VruMetrics:
             raise ValueError(f"t_s must be finite, got {t_s!r}")
         if self._prev is not None and t_s <= self._prev[0]:
             raise ValueError(f"t_s must increase: {t_s!r} after {self._prev[0]!r}")
-        ev = _check_velocity(ego_v_xy, "ego_v_xy")
-        vv = _check_velocity(vru_v_xy, "vru_v_xy")
+        evx, evy = _check_velocity(ego_v_xy, "ego_v_xy")
+        vvx, vvy = _check_velocity(vru_v_xy, "vru_v_xy")
         if self.t_first_s is None:
             self.t_first_s = t_s
 
-        distance = footprint_distance_m(ego, vru)
+        # the SAT terms of the pair, once: the distance and the TTC use them, and the next tick's
+        # swept test (which is on this tick's footprints)
+        terms = _sat_terms(ego, vru)
+        distance = _distance_m(ego, vru, terms)   # footprint_distance_m(ego, vru)
         contact = distance == 0.0
         contact_t = t_s if contact else None
         if self.swept_collision and self._prev is not None and not self.collision:
             t0, ego0, vru0 = self._prev
-            dt = t_s - t0
-            ve = ((ego.x_m - ego0.x_m) / dt, (ego.y_m - ego0.y_m) / dt)
-            vr = ((vru.x_m - vru0.x_m) / dt, (vru.y_m - vru0.y_m) / dt)
-            tc = time_to_collision_s(ego0, ve, vru0, vr, horizon_s=dt)
+            dt = t_s - t0   # > 0 and not NaN (checked above): a valid horizon
+            vex, vey = (ego.x_m - ego0.x_m) / dt, (ego.y_m - ego0.y_m) / dt
+            vrx, vry = (vru.x_m - vru0.x_m) / dt, (vru.y_m - vru0.y_m) / dt
+            # as time_to_collision_s checks them (a huge jump over a tiny dt can overflow)
+            if not (math.isfinite(vex) and math.isfinite(vey)):
+                raise ValueError(f"va_xy must be finite, got {(vex, vey)!r}")
+            if not (math.isfinite(vrx) and math.isfinite(vry)):
+                raise ValueError(f"vb_xy must be finite, got {(vrx, vry)!r}")
+            tc = _collision_sweep_s(self._prev_terms, vex - vrx, vey - vry, dt)   # of ego0, vru0
             if math.isfinite(tc):
                 contact_t = min(t0 + tc, t_s)
         if distance < self.min_distance_m:
@@ -214,15 +230,16 @@ class VruMetrics:
             if self.min_distance_m > 0.0:   # contact between ticks
                 self.min_distance_m, self.min_distance_t_s = 0.0, contact_t
 
-        ttc = time_to_collision_s(ego, ev, vru, vv, horizon_s=self.ttc_horizon_s)
+        # ttc_horizon_s was checked (> 0) in __init__
+        ttc = _collision_sweep_s(terms, evx - vvx, evy - vvy, self.ttc_horizon_s)
         if ttc < self.min_ttc_s:
             self.min_ttc_s, self.min_ttc_t_s = ttc, t_s
 
         ttz_ego = ttz_vru = gap = math.inf
         vru_in_zone = None
         if zone is not None:
-            ttz_ego = time_to_zone_s(zone, ego, ev, self.stopped_speed_mps)
-            ttz_vru = time_to_zone_s(zone, vru, vv, self.stopped_speed_mps)
+            ttz_ego = _ttz_s(zone, ego, evx, evy, self.stopped_speed_mps)
+            ttz_vru = _ttz_s(zone, vru, vvx, vvy, self.stopped_speed_mps)
             vru_in_zone = ttz_vru == 0.0
             if 0.0 < ttz_ego < math.inf and 0.0 < ttz_vru < math.inf:
                 gap = abs(ttz_ego - ttz_vru)
@@ -235,6 +252,7 @@ class VruMetrics:
 
         self.ticks += 1
         self._prev = (t_s, ego, vru)
+        self._prev_terms = terms
         self._last = self._record(t_s, distance, contact, ttc, ttz_ego, ttz_vru, gap, vru_in_zone)
         return self._last
 

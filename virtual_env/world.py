@@ -101,6 +101,11 @@ class World:
             self._static_prisms: list[Prism] = [prism_of_polygon(np.array(o.polygon_m), o.height_m, -2 - i)
                                                 for i, o in enumerate(scenario.map.occluders)]
             self.scans = 0
+        # each VRU's conflict zone (its path's crossing with the ego's route) never moves: made (and
+        # checked) once here, not every tick; None for the other actors
+        self._zones: list[DiscZone | None] = [
+            DiscZone(*a.conflict_point_m, a.spec.conflict_radius_m) if a.spec.kind in VRU_KINDS else None
+            for a in self.actors]
         self.metrics = RunMetrics(pass_min_distance_m=scenario.pass_criteria.min_distance_m)
         st = scenario.ego.start
         self.ego = EgoPose(st.x_m, st.y_m, st.yaw_rad, scenario.ego.start_speed_mps)
@@ -142,13 +147,14 @@ class World:
                 a.step(self.dt_s)
         ego_fp = self.ego_footprint()
         ego_v = (e.speed_mps * math.cos(e.yaw_rad), e.speed_mps * math.sin(e.yaw_rad))
+        # the actors have moved: each one's footprint once this tick, for the metrics, the collision
+        # check and the sensor (footprints are immutable)
+        actor_fps = [self.actor_footprint(a) for a in self.actors]
         if self.ego_known:
             vrus = []
-            for a in self.actors:
-                fp = self.actor_footprint(a)
-                vx, vy = a.velocity()
-                if a.spec.kind in VRU_KINDS:
-                    zone = DiscZone(*a.conflict_point_m, a.spec.conflict_radius_m)
+            for a, fp, zone in zip(self.actors, actor_fps, self._zones):
+                if zone is not None:   # a VRU
+                    vx, vy = a.velocity()
                     vrus.append((a.spec.actor_id, a.spec.kind, fp, vx, vy, zone))
                 elif self.collision_with is None and footprints_intersect(ego_fp, fp):
                     self._collide(a.spec.actor_id, t_s, out)
@@ -175,13 +181,13 @@ class World:
                 out.events.append(("ego_finished", {"t_s": t_s, "progress_m": self.progress_m}))
         if self.lidar is not None:
             if frame % self.lidar_every == 0 and self.ego_known:   # no pose to scan from before the first
-                prisms = self._static_prisms + [prism_of_footprint(self.actor_footprint(a), a.spec.height_m,
-                                                                   a.spec.actor_id) for a in self.actors]
+                prisms = self._static_prisms + [prism_of_footprint(fp, a.spec.height_m, a.spec.actor_id)
+                                                for a, fp in zip(self.actors, actor_fps)]
                 out.scan = self.lidar.scan(ego_fp, prisms)
                 self.scans += 1
         elif frame % self.sensor_every == 0:
             measured = self.sensor.detect(
-                ego_fp, [(a.spec.actor_id, a.spec.kind, self.actor_footprint(a), *a.velocity()) for a in self.actors])
+                ego_fp, [(a.spec.actor_id, a.spec.kind, fp, *a.velocity()) for a, fp in zip(self.actors, actor_fps)])
             if self.latency_s > 0.0 or self.latency_jitter_s > 0.0:
                 delay = self.latency_s + (self._latency_rng.uniform(0.0, self.latency_jitter_s)
                                           if self.latency_jitter_s > 0.0 else 0.0)
