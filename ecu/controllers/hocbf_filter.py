@@ -124,7 +124,8 @@ import numpy as np
 from ecu.actuation import steer_from_yaw_rate, yaw_rate_from_steer
 from ecu.controllers import params_from_dict
 from ecu.controllers.safety_filter import (ROW_NORM_EPS, STATUS_BAD_INPUT, STATUS_NO_QP, STATUS_UNSATISFIABLE_ROW,
-                                           QpSafetyFilter, SafetyFilterParams, circle_cover, object_circle_covers)
+                                           QpSafetyFilter, SafetyFilterParams, circle_cover, object_circle_covers,
+                                           object_circle_lists)
 from ecu.interfaces import EgoState, MotionCommand, Route, TrackedObject
 
 _STATUS_EXACT_INFEASIBLE = -4.0  # solver "exact": no input meets every row
@@ -190,6 +191,8 @@ class HocbfSafetyFilter(QpSafetyFilter):
         self.params = p = HocbfParams.from_dict(params)
         self.steer_max_rad = p.steer_max_rad
         self._ego_offsets, self._ego_radius = circle_cover(p.ego_length_m, p.ego_width_m, p.ego_circles)
+        self._ego_offsets_m = self._ego_offsets.tolist()   # the same offsets as floats, for the per-circle loops
+        self._two_s_pairs: dict[int, np.ndarray] = {}    # m -> 2 s_k per pair (barrier_rows)
         self._rows_per_object = p.ego_circles * p.max_object_circles
         self.n_rows = 2 + p.max_objects * self._rows_per_object
         self._setup_qp()
@@ -246,13 +249,18 @@ class HocbfSafetyFilter(QpSafetyFilter):
     # --- model pieces -------------------------------------------------------------------------
     def input_bounds(self, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds (2,) of u = [a, w] at ``speed_mps``."""
+        w_max = self._yaw_rate_max(speed_mps)
+        a_min, a_max = self.accel_bounds()
+        return np.array([a_min, -w_max]), np.array([a_max, w_max])
+
+    def _yaw_rate_max(self, speed_mps: float) -> float:
+        """w_max(v) = min(v tan(delta_max) / L, mu g / v) [rad/s], the bound of |w|."""
         p = self.params
         v = abs(speed_mps)
         w_max = v * math.tan(p.steer_max_rad) / p.wheelbase_m
         if v > 0.0:
             w_max = min(w_max, p.friction_coeff * p.gravity_mps2 / v)
-        a_min, a_max = self.accel_bounds()
-        return np.array([a_min, -w_max]), np.array([a_max, w_max])
+        return w_max
 
     def weights(self, speed_mps: float) -> np.ndarray:
         """Cost weights (2,) [W_a, W_w] at ``speed_mps``."""
@@ -266,8 +274,13 @@ class HocbfSafetyFilter(QpSafetyFilter):
         diag(S) (2,). In z the cost is isotropic, which keeps ADMM well conditioned although W_w
         is about 10^3 W_a at speed."""
         w = self.weights(speed_mps)
-        scale = np.array([1.0, math.sqrt(w[1] / w[0])])
+        scale = self._z_scale(speed_mps)
         return np.full(2, 2.0 * w[0]), -2.0 * w[0] * scale * u_nom, scale
+
+    def _z_scale(self, speed_mps: float) -> np.ndarray:
+        """diag(S) (2,) = [1, sqrt(W_w / W_a)] (the exact solver needs only this part of the cost)."""
+        p = self.params
+        return np.array([1.0, math.sqrt((p.weight_yaw_rate + p.weight_lat_accel * speed_mps ** 2) / p.weight_accel)])
 
     def object_circles(self, objects: Sequence[TrackedObject]) -> tuple[np.ndarray, ...]:
         """Circle covers of ``objects`` (see :func:`object_circle_covers`)."""
@@ -278,24 +291,41 @@ class HocbfSafetyFilter(QpSafetyFilter):
         (already predicted and selected); see the module docstring for the equations.
 
         Row order: ego circle major, object circles (in object order) minor, i.e. row
-        k * M + j pairs ego circle k with object circle j."""
+        k * M + j pairs ego circle k with object circle j.
+
+        This runs every frame, so numpy's per-call cost counts: the per-circle numbers are floats,
+        the per-pair ones array operations with the equations' elementwise order (the same bits as
+        the plain array form), and the dot products stay numpy's einsum and matmul, whose
+        summation (BLAS, FMA) a loop of floats would not repeat bit for bit."""
         p = self.params
         psi, v, w_m = ego.yaw_rad, ego.speed_mps, ego.yaw_rate_radps
-        q, v_o, r_o, obj_idx = self.object_circles(objects)
-        n_e, m = len(self._ego_offsets), len(r_o)
+        centres, vels, radii, obj_idx = object_circle_lists(objects, p.max_object_circles)
+        n_e, m = len(self._ego_offsets), len(radii)
         if m == 0:
             z = np.zeros(0)
             return BarrierRows(np.zeros((0, 2)), z, z, z, np.zeros(0, dtype=int), 0)
-        e = np.array([math.cos(psi), math.sin(psi)])
-        n = np.array([-e[1], e[0]])
-        s = self._ego_offsets
-        c = np.array([ego.x_m, ego.y_m]) + s[:, None] * e  # ego circle centres (n_e, 2)
-        c_dot = v * e + (s * w_m)[:, None] * n  # their velocities (n_e, 2)
-        r_now = (c[:, None, :] - q[None, :, :]).reshape(-1, 2)  # (n_e * m, 2)
-        v_pair = np.tile(v_o, (n_e, 1))
-        dv = (c_dot[:, None, :] - v_o[None, :, :]).reshape(-1, 2)
+        cos_psi, sin_psi = math.cos(psi), math.sin(psi)
+        e = np.array([cos_psi, sin_psi])
+        n = np.array([-sin_psi, cos_psi])
+        # ego circles: centres c_k = p + s_k e and velocities c_k' = v e + s_k w_m n, flat [x_0, y_0, ...]
+        c, c_dot = [], []
+        for s_k in self._ego_offsets_m:
+            c += (ego.x_m + s_k * cos_psi, ego.y_m + s_k * sin_psi)
+            c_dot += (v * cos_psi + (s_k * w_m) * -sin_psi, v * sin_psi + (s_k * w_m) * cos_psi)
+        # the pairs' r = c_k - q_j and dv = c_k' - v_o, stacked as A = [r, r, dv] and B = [r, dv, dv]
+        # so that one subtraction each and one einsum give r.r, r.dv and dv.dv (3 k, 2)
+        k = n_e * m
+        pair_a = (np.array(c + c + c_dot).reshape(3, n_e, 1, 2)
+                  - np.array(centres + centres + vels).reshape(3, 1, m, 2)).reshape(-1, 2)
+        pair_b = (np.array(c + c_dot + c_dot).reshape(3, n_e, 1, 2)
+                  - np.array(centres + vels + vels).reshape(3, 1, m, 2)).reshape(-1, 2)
+        dots = np.einsum("ij,ij->i", pair_a, pair_b)
+        r_now, dv = pair_a[:k], pair_b[k:2 * k]
+        rr_now = dots[:k]
         r = r_now
         if p.path_horizon_s > 0.0:
+            v_o = np.array(vels).reshape(-1, 2)
+            v_pair = np.tile(v_o, (n_e, 1))
             # nearest point of each object circle's path q_j + v_o tau, tau in [0, T_p]
             speed2 = np.einsum("ij,ij->i", v_pair, v_pair)
             moving = speed2 > 1e-12
@@ -306,18 +336,32 @@ class HocbfSafetyFilter(QpSafetyFilter):
             inner = (tau > 0.0) & (tau < p.path_horizon_s)
             # inside the swept segment only the motion across the path changes h
             dv[inner] -= (np.einsum("ij,ij->i", dv[inner], v_pair[inner]) / speed2[inner])[:, None] * v_pair[inner]
-        r_o_pair = np.tile(r_o, n_e)
-        D = self._ego_radius + r_o_pair + p.min_distance_m + p.margin_m
-        s_pair = np.repeat(s, m)
+            rr, r_dv, dv_dv = (np.einsum("ij,ij->i", a, b) for a, b in ((r, r), (r, dv), (dv, dv)))
+        else:
+            rr, r_dv, dv_dv = rr_now, dots[k:2 * k], dots[2 * k:]
+        # per object circle: D = r_e + r_o + min_distance + margin (left to right, as the array sum)
+        d_sq = []
+        for r_o in radii:
+            d_m = self._ego_radius + r_o + p.min_distance_m + p.margin_m
+            d_sq.append(d_m * d_m)
         r_e = r @ e
-        h = np.einsum("ij,ij->i", r, r) - D * D
-        h_dot = 2.0 * np.einsum("ij,ij->i", r, dv)
-        drift = 2.0 * np.einsum("ij,ij->i", dv, dv) - 2.0 * s_pair * w_m ** 2 * r_e
+        h = rr - np.array(d_sq * n_e)  # the pairs' D^2, tiled over the ego circles
+        h_dot = 2.0 * r_dv
+        drift = 2.0 * dv_dv - self._two_s_pair(m) * w_m ** 2 * r_e
         a1, a2 = p.alpha1_1ps, p.alpha2_1ps
-        G = np.column_stack((2.0 * r_e, 2.0 * v * (r @ n)))
+        G = np.empty((k, 2))
+        np.multiply(2.0, r_e, out=G[:, 0])
+        np.multiply(2.0 * v, r @ n, out=G[:, 1])
         b = -(drift + (a1 + a2) * h_dot + a1 * a2 * h)
-        dist = np.sqrt(np.einsum("ij,ij->i", r_now, r_now)) - self._ego_radius - r_o_pair
-        return BarrierRows(G, b, h, dist, np.tile(obj_idx, n_e), len(objects))
+        dist = np.sqrt(rr_now) - self._ego_radius - np.array(radii * n_e)
+        return BarrierRows(G, b, h, dist, np.array(obj_idx * n_e), len(objects))
+
+    def _two_s_pair(self, m: int) -> np.ndarray:
+        """2 s_k of each pair's ego circle (n_e * m,), made once per number m of object circles."""
+        two_s = self._two_s_pairs.get(m)
+        if two_s is None:
+            two_s = self._two_s_pairs[m] = 2.0 * np.repeat(self._ego_offsets, m)
+        return two_s
 
     def _assemble(self, rows: BarrierRows, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray) -> int:
         """Write the rows, in z = S u, into the fixed-pattern data Ax (2(m-1),), l (m,), u (m,);
@@ -354,25 +398,27 @@ class HocbfSafetyFilter(QpSafetyFilter):
         if not self.inputs_finite(ego, nominal, objects):
             return self._fallback(nominal, debug, STATUS_BAD_INPUT)
         selected = self.select_objects(ego, objects)
-        rows = self.barrier_rows(ego, selected)
-        lo, hi = self.input_bounds(v)
         w_nom = yaw_rate_from_steer(nominal.steer_rad, v, p.wheelbase_m)
+        w_max = self._yaw_rate_max(v)
+        debug.update(yaw_rate_nom_radps=w_nom, yaw_rate_cmd_radps=w_nom, yaw_rate_max_radps=w_max)
+        if not selected:  # no barrier rows: the nominal command holds (the frame's most common case)
+            return nominal, debug
+        rows = self.barrier_rows(ego, selected)
         u_nom = np.array([nominal.accel_mps2, w_nom])
-        debug.update(n_objects=float(rows.n_objects), n_constraints=float(len(rows.b)),
-                     yaw_rate_nom_radps=w_nom, yaw_rate_cmd_radps=w_nom, yaw_rate_max_radps=float(hi[1]))
-        if len(rows.b):
-            debug["min_h_m2"] = float(np.min(rows.h))
-            debug["min_distance_est_m"] = float(np.min(rows.distance_m))
-        if np.all(rows.G @ u_nom >= rows.b):
+        debug.update(n_objects=float(rows.n_objects), n_constraints=float(len(rows.b)))
+        debug["min_h_m2"] = float(rows.h.min())
+        debug["min_distance_est_m"] = float(rows.distance_m.min())
+        if (rows.G @ u_nom >= rows.b).all():
             return nominal, debug
 
         debug["intervened"] = 1.0
         norm = np.hypot(rows.G[:, 0], rows.G[:, 1])
-        if np.any((norm <= ROW_NORM_EPS) & (rows.b > 0.0)):
+        if ((norm <= ROW_NORM_EPS) & (rows.b > 0.0)).any():
             return self._fallback(nominal, debug, STATUS_UNSATISFIABLE_ROW)
-        Px, q, scale = self.cost(v, u_nom)
+        lo, hi = self.input_bounds(v)
         if p.solver == "exact":
-            return self._finish_exact(rows, lo, hi, scale, u_nom, w_nom, v, nominal, debug)
+            return self._finish_exact(rows, lo, hi, self._z_scale(v), u_nom, w_nom, v, nominal, debug)
+        Px, q, scale = self.cost(v, u_nom)
         k = self._assemble(rows, lo, hi, scale)
         t0 = time.perf_counter()
         self._prob.update(Px=Px, q=q, Ax=self._Ax, l=self._l, u=self._u)

@@ -31,6 +31,7 @@ ego state was not finite; the output is then 0.0 and the search index is kept).
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -38,7 +39,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from runtime.angles import wrap_angle
-from ecu.path.reference_path import clean_waypoints, closest_on_segments
+from ecu.path.reference_path import clean_waypoints
 from ecu.controllers import check_finite_fields, params_from_dict
 from ecu.interfaces import EgoState, Route
 
@@ -69,7 +70,13 @@ class PurePursuitParams:
 
 
 class _Polyline:
-    """Segment data of a route, computed once per route (O(N))."""
+    """Segment data of a route, computed once per route (O(N)).
+
+    The per-frame queries (:meth:`project`, :meth:`point_at`) run on plain float lists: a route
+    has a handful of segments, on which numpy's per-call overhead costs more than the arithmetic.
+    Every value is the same IEEE operation, in the same order, as the vectorised form
+    (``ecu.path.reference_path.closest_on_segments``), so the results are bit for bit the same.
+    """
 
     def __init__(self, waypoints_m: np.ndarray) -> None:
         wp = clean_waypoints(waypoints_m)
@@ -79,24 +86,46 @@ class _Polyline:
         self.tangent = self.delta / self.length[:, None]
         self.s = np.concatenate(([0.0], np.cumsum(self.length)))  # (N,) arc length at each waypoint
         self.n_seg = len(self.length)
+        # the same tables as float lists, for the per-frame loops
+        self._px, self._py = wp[:, 0].tolist(), wp[:, 1].tolist()
+        self._dx, self._dy = self.delta[:, 0].tolist(), self.delta[:, 1].tolist()
+        self._len_m = self.length.tolist()
+        self._len2_m2 = (self.length ** 2).tolist()
+        self._tx, self._ty = self.tangent[:, 0].tolist(), self.tangent[:, 1].tolist()
+        self.s_m = self.s.tolist()
+
+    def tangent_at(self, seg: int) -> tuple[float, float]:
+        """Unit tangent (tx, ty) of segment ``seg``."""
+        return self._tx[seg], self._ty[seg]
 
     def project(self, x: float, y: float, i0: int, i1: int) -> tuple[int, float, float, float]:
-        """Closest point of (x, y) on segments i0..i1-1: (segment, arc length, qx, qy)."""
-        a = self.points[i0:i1]
-        d = self.delta[i0:i1]
-        k, tk, _, _ = closest_on_segments(x, y, a[:, 0], a[:, 1], d, self.length[i0:i1] ** 2,
-                                          i0 == 0, i1 == self.n_seg)
-        seg = i0 + k
-        return seg, float(self.s[seg] + tk * self.length[seg]), float(a[k, 0] + tk * d[k, 0]), \
-            float(a[k, 1] + tk * d[k, 1])
+        """Closest point of (x, y) on segments i0..i1-1: (segment, arc length, qx, qy). The first
+        segment is open backwards and the last one forwards (the route goes on straight)."""
+        px, py, dx, dy, len2 = self._px, self._py, self._dx, self._dy, self._len2_m2
+        last = self.n_seg - 1
+        seg, t_seg, best_d2 = i0, 0.0, 0.0
+        for i in range(i0, i1):
+            rel_x = x - px[i]
+            rel_y = y - py[i]
+            t = (rel_x * dx[i] + rel_y * dy[i]) / len2[i]
+            # np.clip(t, lo, hi) exactly: max as (t > lo ? t : lo), then min as (t < hi ? t : hi)
+            if i != 0:
+                t = t if t > 0.0 else 0.0
+            if i != last:
+                t = t if t < 1.0 else 1.0
+            ex = rel_x - t * dx[i]
+            ey = rel_y - t * dy[i]
+            d2 = ex * ex + ey * ey
+            if i == i0 or d2 < best_d2:  # strict: the first of equal distances, as np.argmin
+                seg, t_seg, best_d2 = i, t, d2
+        return seg, self.s_m[seg] + t_seg * self._len_m[seg], px[seg] + t_seg * dx[seg], py[seg] + t_seg * dy[seg]
 
     def point_at(self, s: float) -> tuple[float, float]:
         """Point at arc length ``s`` on the polyline, extended beyond both ends."""
-        k = int(np.searchsorted(self.s, s, side="right")) - 1
+        k = bisect.bisect_right(self.s_m, s) - 1   # np.searchsorted(self.s, s, side="right") - 1
         k = min(max(k, 0), self.n_seg - 1)
-        ds = s - self.s[k]
-        return (float(self.points[k, 0] + ds * self.tangent[k, 0]),
-                float(self.points[k, 1] + ds * self.tangent[k, 1]))
+        ds = s - self.s_m[k]
+        return self._px[k] + ds * self._tx[k], self._py[k] + ds * self._ty[k]
 
 
 class PurePursuitController:
@@ -124,7 +153,7 @@ class PurePursuitController:
         poly = self._poly
         assert poly is not None
         x, y, psi, v = ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps
-        if not all(math.isfinite(val) for val in (x, y, psi, v)):
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(psi) and math.isfinite(v)):
             return 0.0, {"cross_track_error_m": 0.0, "heading_error_rad": 0.0, "lookahead_m": 0.0,
                          "path_s_m": self._s, "segment_index": float(self._seg),
                          "steer_unclamped_rad": 0.0, "past_end": 0.0, "valid": 0.0}
@@ -134,13 +163,13 @@ class PurePursuitController:
             self._full_search = False
         else:
             i0 = self._seg
-            i1 = int(np.searchsorted(poly.s, self._s + p.search_window_m, side="right"))
+            i1 = bisect.bisect_right(poly.s_m, self._s + p.search_window_m)   # np.searchsorted(side="right")
             i1 = min(max(i1, i0 + 1), poly.n_seg)
         seg, s_q, qx, qy = poly.project(x, y, i0, i1)
         self._seg, self._s = seg, s_q
 
-        tx, ty = poly.tangent[seg]
-        cross_track = float(tx * (y - qy) - ty * (x - qx))
+        tx, ty = poly.tangent_at(seg)
+        cross_track = tx * (y - qy) - ty * (x - qx)
         heading_err = wrap_angle(psi - math.atan2(ty, tx))
 
         lookahead = min(max(p.lookahead_gain_s * abs(v), p.lookahead_min_m), p.lookahead_max_m)
@@ -158,6 +187,6 @@ class PurePursuitController:
             "path_s_m": s_q,
             "segment_index": float(seg),
             "steer_unclamped_rad": steer,
-            "past_end": 1.0 if s_q > poly.s[-1] else 0.0,
+            "past_end": 1.0 if s_q > poly.s_m[-1] else 0.0,
             "valid": 1.0,
         }

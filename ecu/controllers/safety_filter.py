@@ -28,9 +28,11 @@ tests/ecu/test_safety_filter.py pins both.
 """
 from __future__ import annotations
 
+import functools
 import math
+import operator
 from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping, Self, Sequence
+from typing import Any, Callable, ClassVar, Mapping, Self, Sequence
 
 import numpy as np
 
@@ -119,25 +121,46 @@ def select_nearest_objects(ego: EgoState, objects: Sequence[TrackedObject], ego_
     return [o for _, o in ranked[:max_objects]]
 
 
-def object_circle_covers(objects: Sequence[TrackedObject], max_object_circles: int) -> tuple[np.ndarray, ...]:
-    """Circle covers of ``objects``: centres (M, 2), velocities (M, 2), radii (M,) and object
-    index (M,) of all M object circles, each object covered along its longer side by
-    n_o = clamp(ceil(long / short), 1, ``max_object_circles``) circles (:func:`circle_cover`)."""
+def object_circle_lists(objects: Sequence[TrackedObject], max_object_circles: int) -> tuple[list, ...]:
+    """:func:`object_circle_covers` as plain lists, for callers that go on with floats (the same
+    numbers, bit for bit): centres [x_0, y_0, x_1, y_1, ...] (2M,), velocities [vx_0, vy_0, ...]
+    (2M,), radii (M,) and object index (M,)."""
     centres, vels, radii, index = [], [], [], []
     for i, o in enumerate(objects):
         long_m, short_m, axis_yaw = o.length_m, o.width_m, o.yaw_rad
         if short_m > long_m:
             long_m, short_m, axis_yaw = short_m, long_m, axis_yaw + 0.5 * math.pi
         n_o = min(max_object_circles, max(1, math.ceil(long_m / max(short_m, 1e-6) - 1e-9)))
-        offsets, r_o = circle_cover(long_m, short_m, n_o)
+        # circle_cover(long_m, short_m, n_o) in floats: the same operations, without numpy's per-call cost
+        seg = long_m / n_o
+        r_o = math.hypot(0.5 * seg, 0.5 * short_m)
         cx, cy = math.cos(axis_yaw), math.sin(axis_yaw)
-        for off in offsets:
-            centres.append((o.x_m + off * cx, o.y_m + off * cy))
-            vels.append((o.vx_mps, o.vy_mps))
+        for k in range(n_o):
+            off = -0.5 * long_m + (k + 0.5) * seg
+            centres += (o.x_m + off * cx, o.y_m + off * cy)
+            vels += (o.vx_mps, o.vy_mps)
             radii.append(r_o)
             index.append(i)
+    return centres, vels, radii, index
+
+
+def object_circle_covers(objects: Sequence[TrackedObject], max_object_circles: int) -> tuple[np.ndarray, ...]:
+    """Circle covers of ``objects``: centres (M, 2), velocities (M, 2), radii (M,) and object
+    index (M,) of all M object circles, each object covered along its longer side by
+    n_o = clamp(ceil(long / short), 1, ``max_object_circles``) circles (:func:`circle_cover`)."""
+    centres, vels, radii, index = object_circle_lists(objects, max_object_circles)
     return (np.array(centres, dtype=float).reshape(-1, 2), np.array(vels, dtype=float).reshape(-1, 2),
             np.array(radii, dtype=float), np.array(index, dtype=int))
+
+
+@functools.lru_cache(maxsize=None)
+def _fields_getter(names: tuple[str, ...]) -> Callable[[Any], tuple]:
+    """A function returning the tuple of the fields ``names`` of its argument (one attrgetter
+    call per object instead of a getattr per field: the input check runs every frame)."""
+    if len(names) == 1:
+        get_one = operator.attrgetter(names[0])
+        return lambda obj: (get_one(obj),)
+    return operator.attrgetter(*names)
 
 
 class QpSafetyFilter:
@@ -156,9 +179,11 @@ class QpSafetyFilter:
     def inputs_finite(self, ego: EgoState, nominal: MotionCommand, objects: Sequence[TrackedObject]) -> bool:
         """True if every ego field the filter reads, the nominal command and every object's numbers
         are finite (else the caller falls back with ``STATUS_BAD_INPUT``)."""
-        return (all(math.isfinite(getattr(ego, name)) for name in self.EGO_INPUTS)
-                and math.isfinite(nominal.accel_mps2) and math.isfinite(nominal.steer_rad)
-                and all(math.isfinite(getattr(o, name)) for o in objects for name in self.OBJECT_INPUTS))
+        isfinite = math.isfinite
+        object_fields = _fields_getter(self.OBJECT_INPUTS)
+        return (all(map(isfinite, _fields_getter(self.EGO_INPUTS)(ego)))
+                and isfinite(nominal.accel_mps2) and isfinite(nominal.steer_rad)
+                and all(all(map(isfinite, object_fields(o))) for o in objects))
 
     def select_objects(self, ego: EgoState, objects: Sequence[TrackedObject]) -> list[TrackedObject]:
         """Objects predicted to ``ego.t_s``, within ``max_range_m``, nearest ``max_objects`` first."""
@@ -184,4 +209,5 @@ class QpSafetyFilter:
 
 
 __all__ = ["SafetyFilterParams", "QpSafetyFilter", "circle_cover", "select_nearest_objects",
-           "object_circle_covers", "STATUS_NO_QP", "STATUS_BAD_INPUT", "STATUS_UNSATISFIABLE_ROW", "ROW_NORM_EPS"]
+           "object_circle_covers", "object_circle_lists", "STATUS_NO_QP", "STATUS_BAD_INPUT",
+           "STATUS_UNSATISFIABLE_ROW", "ROW_NORM_EPS"]
