@@ -40,8 +40,9 @@ def crc15_can(bits: Sequence[int]) -> int:
 
 # The bus server counts the bits of every frame it carries; bit by bit in Python that was about
 # 180 us of its 560 us per lockstep tick. Both the CRC and the stuffing are state machines, so they
-# advance a byte at a time through tables made once here (the bit-by-bit forms above and in the
-# tests are the reference they are checked against).
+# advance a byte at a time through tables made once here, from the state after the frame's header
+# (_header, kept per id and DLC); the bit-by-bit forms above and in the tests are the reference
+# they are checked against.
 def _crc15_byte_table() -> list[int]:
     table = []
     for byte in range(256):
@@ -83,28 +84,51 @@ def _stuff_byte_table() -> list[tuple[int, int]]:
 _STUFF_TABLE = _stuff_byte_table()
 
 
-def _crc15_of(value: int, nbits: int) -> int:
-    """CRC-15 over the ``nbits`` low bits of ``value``, most significant first."""
-    crc = 0
-    lead = nbits % 8
-    for i in range(lead):
-        crc = _crc15_bit(crc, (value >> (nbits - 1 - i)) & 1)
-    for byte in (value & ((1 << (nbits - lead)) - 1)).to_bytes((nbits - lead) // 8, "big"):
-        crc = ((crc << 8) & 0x7FFF) ^ _CRC15_TABLE[((crc >> 7) ^ byte) & 0xFF]
-    return crc
+# The 7-bit table for the CRC's last 7 bits (its first 8 go through the byte table).
+def _stuff_7bit_table() -> list[tuple[int, int]]:
+    table = []
+    for state in range(_STUFF_STATES):
+        for low in range(128):
+            st, added = state, 0
+            for i in range(7):
+                st, a = _stuff_bit(st, (low >> (6 - i)) & 1)
+                added += a
+            table.append((st, added))
+    return table
 
 
-def _stuff_count(value: int, nbits: int) -> int:
-    """Stuff bits that the ``nbits`` low bits of ``value`` (most significant first) need."""
-    state = stuffed = 0
-    lead = nbits % 8
-    for i in range(lead):
-        state, a = _stuff_bit(state, (value >> (nbits - 1 - i)) & 1)
+_STUFF_TABLE_7 = _stuff_7bit_table()
+
+# The arbitration and control fields are the same for every frame of an id and DLC: their CRC,
+# stuffing state, stuff bits and length are computed bit by bit once and kept (a bounded cache:
+# whatever ids a client sends, it holds at most _HEADER_CACHE_MAX entries). A frame then costs
+# its data bytes and CRC through the tables.
+_HEADER_CACHE_MAX = 4096
+_headers: dict[tuple[int, bool, int], tuple[int, int, int, int]] = {}
+
+
+def _header(can_id: int, is_extended_id: bool, dlc: int) -> tuple[int, int, int, int]:
+    """(CRC, stuffing state, stuff bits, bits) after SOF, arbitration and control fields."""
+    key = (can_id, is_extended_id, dlc)
+    got = _headers.get(key)
+    if got is not None:
+        return got
+    if is_extended_id:
+        # base id, SRR 1, IDE 1, extension, RTR 0, r1 0, r0 0
+        value, nbits = ((can_id >> 18) << 23) | (0b11 << 21) | ((can_id & 0x3FFFF) << 3), 1 + 11 + 2 + 18 + 3
+    else:
+        value, nbits = can_id << 3, 1 + 11 + 3   # base id, RTR 0, IDE 0, r0 0
+    value, nbits = (value << 4) | dlc, nbits + 4
+    crc = state = stuffed = 0
+    for i in range(nbits):
+        bit = (value >> (nbits - 1 - i)) & 1
+        crc = _crc15_bit(crc, bit)
+        state, a = _stuff_bit(state, bit)
         stuffed += a
-    for byte in (value & ((1 << (nbits - lead)) - 1)).to_bytes((nbits - lead) // 8, "big"):
-        state, a = _STUFF_TABLE[state * 256 + byte]
-        stuffed += a
-    return stuffed
+    if len(_headers) >= _HEADER_CACHE_MAX:
+        _headers.clear()
+    got = _headers[key] = (crc, state, stuffed, nbits)
+    return got
 
 
 def can_frame_bit_bounds(dlc: int) -> tuple[int, int]:
@@ -128,24 +152,22 @@ def can_frame_bit_count(can_id: int, data: bytes | bytearray, is_extended_id: bo
     dlc = len(data)
     if dlc > 8:
         raise ValueError(f"classic CAN carries at most 8 data bytes, got {dlc}")
-    # the bit stream as one integer: SOF (0), arbitration, control, data, most significant first
     if is_extended_id:
         if not 0 <= can_id <= 0x1FFFFFFF:
             raise ValueError(f"extended id 0x{can_id:X} out of range")
-        # base id, SRR 1, IDE 1, extension, RTR 0, r1 0, r0 0
-        head, nbits = ((can_id >> 18) << 23) | (0b11 << 21) | ((can_id & 0x3FFFF) << 3), 1 + 11 + 2 + 18 + 3
-    else:
-        if not 0 <= can_id <= 0x7FF:
-            raise ValueError(f"standard id 0x{can_id:X} out of range")
-        head, nbits = can_id << 3, 1 + 11 + 3   # base id, RTR 0, IDE 0, r0 0
-    value = (head << 4) | dlc
-    nbits += 4
-    if dlc:
-        value = (value << (8 * dlc)) | int.from_bytes(data, "big")
-        nbits += 8 * dlc
-    value = (value << 15) | _crc15_of(value, nbits)
-    nbits += 15
-    total = nbits + _stuff_count(value, nbits) + _TAIL_BITS
+    elif not 0 <= can_id <= 0x7FF:
+        raise ValueError(f"standard id 0x{can_id:X} out of range")
+    crc, state, stuffed, nbits = _header(can_id, is_extended_id, dlc)
+    crc_table, stuff_table = _CRC15_TABLE, _STUFF_TABLE
+    for byte in data:
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
+        state, a = stuff_table[state * 256 + byte]
+        stuffed += a
+    # the CRC is stuffed too (SOF to the CRC's last bit): its high 8 bits, then its low 7
+    state, a = stuff_table[state * 256 + (crc >> 7)]
+    stuffed += a
+    stuffed += _STUFF_TABLE_7[state * 128 + (crc & 0x7F)][1]
+    total = nbits + 8 * dlc + 15 + stuffed + _TAIL_BITS
     if include_interframe_space:
         total += _INTERFRAME_SPACE_BITS
     return total

@@ -445,3 +445,21 @@ def test_process_refuses_a_non_loopback_host(tmp_path):
     assert proc.returncode == 2
     assert "not a loopback address" in proc.stderr
     assert not (tmp_path / "port").exists()
+
+
+def test_frame_bit_count_keeps_a_bounded_header_cache_and_the_reference_count():
+    """The per-id header state is cached; a client sending ever new ids neither grows it without
+    bound nor gets other counts than the bit-by-bit reference."""
+    import random
+    from transport import can_bus_timing
+    rnd = random.Random(11)
+    for i in range(can_bus_timing._HEADER_CACHE_MAX + 500):
+        can_id = rnd.randrange(1 << 29)
+        data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(9)))
+        if i % 97 == 0:
+            assert can_frame_bit_count(can_id, data, True) == stuffed_length(reference_bits(can_id, data, True)) + 13
+        else:
+            can_frame_bit_count(can_id, data, True)
+        assert len(can_bus_timing._headers) <= can_bus_timing._HEADER_CACHE_MAX
+    for can_id, data in ((0x201, bytes(8)), (0x201, b"\xff" * 8), (0x7FF, b"\x00\xff" * 4)):
+        assert can_frame_bit_count(can_id, data) == stuffed_length(reference_bits(can_id, data, False)) + 13
