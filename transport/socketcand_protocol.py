@@ -86,24 +86,30 @@ def take_command(buf: bytearray) -> tuple[list[tuple[str, str]], bytes | None, b
     return errors, token, True
 
 
+# every one- and two-digit hex text of a byte (either case): a byte word is looked up, not parsed
+# (int(..., 16) would also take a sign or an underscore; the lookup takes hex digits only)
+_HEX_DIGITS = "0123456789abcdefABCDEF"
+_BYTE_VALUE = {**{a: int(a, 16) for a in _HEX_DIGITS}, **{a + b: int(a + b, 16) for a in _HEX_DIGITS for b in _HEX_DIGITS}}
+
+
 def parse_send(words: list[str]) -> tuple[int, bool, bytes]:
     """``(can_id, is_extended_id, data)`` of the words of a ``send`` command (classic CAN only);
     ProtocolError if it is malformed."""
     if len(words) < 3:
         raise ProtocolError("send_short", f"send needs id and dlc: {' '.join(words)[:60]!r}")
     id_text, dlc_text = words[1], words[2]
-    byte_words = words[3:]
-    if byte_words and max(map(len, byte_words)) > 2:
-        raise ProtocolError("bad_byte", f"data byte out of range in {' '.join(words)[:60]!r}")
+    try:
+        data = bytes([_BYTE_VALUE[b] for b in words[3:]])
+    except KeyError:
+        if max(map(len, words[3:])) > 2:
+            raise ProtocolError("bad_byte", f"data byte out of range in {' '.join(words)[:60]!r}") from None
+        raise ProtocolError("bad_hex", f"bad hex in {' '.join(words)[:60]!r}") from None
     try:
         # isalnum() first: int(..., 16) also takes a sign and underscores ("+1", "1_0")
         if not (id_text.isalnum() and dlc_text.isalnum()):
             raise ValueError
         can_id = int(id_text, 16)
         dlc = int(dlc_text, 16)
-        # fromhex() takes hex digits only; a one-digit byte is padded ("0" -> "00"; zfill leaves
-        # a sign where it is, which fromhex then refuses)
-        data = bytes.fromhex("".join([b.zfill(2) for b in byte_words]))
     except ValueError:
         raise ProtocolError("bad_hex", f"bad hex in {' '.join(words)[:60]!r}") from None
     extended = len(id_text) == 8
