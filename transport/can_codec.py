@@ -305,6 +305,14 @@ class VehicleCanCodec:
         """
         spec = self._spec(name)
         given = signals.keys()
+        if not clamp and given == spec.signal_set:
+            # the common case (exactly the message's signals, no clamping): checked for finite
+            # values only, and packed from ``signals`` as given
+            for signal_name in spec.signal_names:
+                value = signals[signal_name]
+                if isinstance(value, float) and not math.isfinite(value):
+                    raise ValueError(f"{spec.name}.{signal_name}: non-finite value {value!r}")
+            return self._sealed_frame(spec, signals, counter)
         reserved = _PROTECTION_SIGNALS.intersection(given)
         if reserved:
             raise ValueError(f"{spec.name}: {', '.join(sorted(reserved))} are filled in by the codec; "
@@ -328,6 +336,10 @@ class VehicleCanCodec:
                 low, high = spec.limits[signal_name]
                 value = low if value < low else high if value > high else value
             values[signal_name] = value
+        return self._sealed_frame(spec, values, counter)
+
+    def _sealed_frame(self, spec: _MessageSpec, values: Mapping[str, Any], counter: int | None) -> can.Message:
+        """The frame of checked ``values`` with its alive counter (see :meth:`encode`) and CRC."""
         if counter is None:
             alive = self._next_counter[spec.name]
             self._next_counter[spec.name] = (alive + 1) % ALIVE_COUNTER_MODULO
