@@ -112,34 +112,29 @@ def _set_colour(c, rgba) -> None:
     c.r, c.g, c.b, c.a = rgba
 
 
-def _corners(x: float, y: float, yaw: float, length: float, width: float) -> list[tuple[float, float]]:
-    c, s = math.cos(yaw), math.sin(yaw)
-    hl, hw = 0.5 * length, 0.5 * width
-    return [(x + c * dx - s * dy, y + s * dx + c * dy) for dx, dy in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))]
-
-
-def _box_point(px: float, py: float, box) -> tuple[float, float, float]:
-    """(qx, qy, squared distance) of the point of the box ``(x, y, yaw, length, width)`` closest to
-    ``(px, py)``: the point clamped to the box in the box's own frame."""
+def _box_frame(box) -> tuple[float, float, float, float, float, float]:
+    """(x, y, cos yaw, sin yaw, half length, half width) of a box ``(x, y, yaw, length, width)``."""
     x, y, yaw, length, width = box
-    c, s = math.cos(yaw), math.sin(yaw)
-    dx, dy = px - x, py - y
-    lx, ly = c * dx + s * dy, c * dy - s * dx
-    hl, hw = 0.5 * length, 0.5 * width
-    lx = -hl if lx < -hl else (hl if lx > hl else lx)
-    ly = -hw if ly < -hw else (hw if ly > hw else ly)
-    qx, qy = x + c * lx - s * ly, y + s * lx + c * ly
-    return qx, qy, (px - qx) ** 2 + (py - qy) ** 2
+    return x, y, math.cos(yaw), math.sin(yaw), 0.5 * length, 0.5 * width
 
 
 def closest_points(a, b):
     """((xa, ya), (xb, yb), distance) of the closest pair of points of two disjoint boxes
     ``(x, y, yaw, length, width)``: the pair of two disjoint convex polygons has a vertex of one of
-    them, so every corner of each is clamped to the other."""
+    them, so every corner of each is clamped to the other: the corner taken into the other box's
+    own frame, clamped to its half sizes, and back. (Each box's cos and sin are taken once, and the
+    clamp is written out in the loop: this runs every world tick.)"""
+    fa, fb = _box_frame(a), _box_frame(b)
     best_d2, best = math.inf, None
-    for box, other, swap in ((a, b, False), (b, a, True)):
-        for px, py in _corners(*box):
-            qx, qy, d2 = _box_point(px, py, other)
+    for (x, y, c, s, hl, hw), (ox, oy, oc, os_, ohl, ohw), swap in ((fa, fb, False), (fb, fa, True)):
+        for dx, dy in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)):
+            px, py = x + c * dx - s * dy, y + s * dx + c * dy
+            ex, ey = px - ox, py - oy
+            lx, ly = oc * ex + os_ * ey, oc * ey - os_ * ex
+            lx = -ohl if lx < -ohl else (ohl if lx > ohl else lx)
+            ly = -ohw if ly < -ohw else (ohw if ly > ohw else ly)
+            qx, qy = ox + oc * lx - os_ * ly, oy + os_ * lx + oc * ly
+            d2 = (px - qx) ** 2 + (py - qy) ** 2
             if d2 < best_d2:
                 best_d2, best = d2, (((qx, qy), (px, py)) if swap else ((px, py), (qx, qy)))
     return best[0], best[1], math.sqrt(best_d2)
@@ -197,6 +192,9 @@ class FoxgloveScene:
     of JSON; twice per scan would double the recording)."""
 
     CARRIED_IN_FULL = frozenset({"/world/lidar"})
+    # the topics ``convert`` reads; for any other it returns [] (the recorder does not call it)
+    CONVERTED = frozenset({"/udp/EgoState", "/world/actors", "/telemetry/world", "/world/gnss_fix",
+                           "/world/lidar", "/ecu/perception"})
 
     def __init__(self, scenario: dict | None, vve: dict | None = None, wall_t0_ns: int = 0) -> None:
         self.scenario = scenario or {}
@@ -207,9 +205,12 @@ class FoxgloveScene:
         self._handlers = {"/udp/EgoState": self._ego_state, "/world/actors": self._actors,
                           "/telemetry/world": self._world, "/world/gnss_fix": self._gnss_fix,
                           "/world/lidar": self._lidar, "/ecu/perception": self._perception}
+        assert self._handlers.keys() == self.CONVERTED
         self._ego = deque(maxlen=64)        # (t_ns, x, y, yaw) of the latest ego poses
+        self._ego_in_order = True           # every pose so far came at or after the one before
         self._tf = FrameTransform(parent_frame_id=MAP_FRAME, child_frame_id=EGO_FRAME)
         self._tf.rotation.w = 1.0
+        self._tf_parts = (self._tf.timestamp, self._tf.translation, self._tf.rotation)   # set every ego pose
         self._actor_ids: tuple[int, ...] = ()
         self._actor_parts: list[list] = []
         self._actor_index: dict[int, int] = {}
@@ -217,7 +218,7 @@ class FoxgloveScene:
         self._pending: tuple[int, list[dict]] | None = None   # (t_ns, actors) waiting for /telemetry/world
         self._min: tuple[float, int, float, tuple, tuple] | None = None  # (d, vru, t_s, p_ego, p_vru)
         self._min_bytes: bytes | None = None
-        self._near_line: SceneUpdate | None = None
+        self._near_line: tuple | None = None   # _line_entity's (SceneUpdate, parts)
         self._fix = LocationFix(frame_id=EGO_FRAME)
         self._fix.position_covariance.extend([0.0] * 9)
         self._fix.position_covariance_type = LocationFix.PositionCovarianceType.UNKNOWN
@@ -321,12 +322,14 @@ class FoxgloveScene:
     # --- the ego frame --------------------------------------------------------------------------------
     def _ego_pose(self, t_ns: int, x: float, y: float, yaw: float) -> list[tuple[str, int, bytes]]:
         _finite(x, y, yaw)
+        if self._ego and t_ns < self._ego[-1][0]:
+            self._ego_in_order = False   # for good: _ego_before then scans every pose
         self._ego.append((t_ns, x, y, yaw))
-        m = self._tf
-        _set_stamp(m, self.wall_t0_ns + t_ns)
-        m.translation.x, m.translation.y = x, y
-        _set_yaw(m.rotation, yaw)
-        return [(TF, t_ns, m.SerializeToString())]
+        stamp, translation, rotation = self._tf_parts
+        stamp.seconds, stamp.nanos = divmod(self.wall_t0_ns + t_ns, 1_000_000_000)
+        translation.x, translation.y = x, y
+        rotation.z, rotation.w = math.sin(0.5 * yaw), math.cos(0.5 * yaw)   # x and y stay 0 (_set_yaw)
+        return [(TF, t_ns, self._tf.SerializeToString())]
 
     def _ego_state(self, t_ns: int, data: bytes) -> list[tuple[str, int, bytes]]:
         """The ego pose the world receives (the ECU's EgoState; every mode has one, also VVE): one
@@ -338,11 +341,18 @@ class FoxgloveScene:
 
     def _ego_before(self, t_ns: int):
         """The ego pose the world used at tick ``t_ns``: the latest one sent before it (else the first)."""
+        ego = self._ego
+        if self._ego_in_order:
+            # poses in time order (the ECU sends them so): the last one before t_ns, from the end
+            for pose in reversed(ego):
+                if pose[0] < t_ns:
+                    return pose
+            return ego[0] if ego else None
         best = None
-        for pose in self._ego:
+        for pose in ego:
             if pose[0] < t_ns:
                 best = pose
-        return best if best is not None else (self._ego[0] if self._ego else None)
+        return best if best is not None else (ego[0] if ego else None)
 
     # --- the dynamic scene ------------------------------------------------------------------------------
     def _actors(self, t_ns: int, data: bytes) -> list[tuple[str, int, bytes]]:
@@ -420,22 +430,23 @@ class FoxgloveScene:
         data = self._actor_scene.SerializeToString() + self._distance_lines(t_ns, log_ns, actors, dist)
         return [(SCENE, t_ns, data)]
 
-    def _line_entity(self, eid: str, rgba, thickness_m: float, z: float, font_px: float) -> SceneUpdate:
+    def _line_entity(self, eid: str, rgba, thickness_m: float, z: float, font_px: float) -> tuple:
+        """A SceneUpdate of one line and its label, with the parts ``_place_line`` sets each time
+        (held once, as the actors' are: upb sub-message views stay valid in their parent)."""
         u = SceneUpdate()
         e = u.entities.add()
         e.frame_id, e.id = MAP_FRAME, eid
-        _line(e, LINE_STRIP, ((0.0, 0.0), (0.0, 0.0)), rgba, thickness_m, z=z)
-        _text(e, 0.0, 0.0, z + 0.4, "", rgba, font_px)
-        return u
+        ln = _line(e, LINE_STRIP, ((0.0, 0.0), (0.0, 0.0)), rgba, thickness_m, z=z)
+        t = _text(e, 0.0, 0.0, z + 0.4, "", rgba, font_px)
+        a, b = ln.points
+        return u, e.timestamp, a, b, t.pose.position, t
 
     @staticmethod
-    def _place_line(u: SceneUpdate, log_ns: int, p, q, text: str) -> bytes:
-        e = u.entities[0]
-        e.timestamp.seconds, e.timestamp.nanos = divmod(log_ns, 1_000_000_000)
-        a, b = e.lines[0].points
+    def _place_line(line: tuple, log_ns: int, p, q, text: str) -> bytes:
+        u, stamp, a, b, text_pos, t = line
+        stamp.seconds, stamp.nanos = divmod(log_ns, 1_000_000_000)
         a.x, a.y, b.x, b.y = p[0], p[1], q[0], q[1]
-        t = e.texts[0]
-        t.pose.position.x, t.pose.position.y = 0.5 * (p[0] + q[0]), 0.5 * (p[1] + q[1])
+        text_pos.x, text_pos.y = 0.5 * (p[0] + q[0]), 0.5 * (p[1] + q[1])
         t.text = text
         return u.SerializeToString()
 
@@ -448,8 +459,10 @@ class FoxgloveScene:
         out = b""
         near = None
         index = self._actor_index
-        if dist:
-            near = min(((v, d) for v, d in dist.items() if v in index), key=lambda vd: vd[1], default=None)
+        if dist:   # the first VRU at the least distance, as min() would give it
+            for v, d in dist.items():
+                if v in index and (near is None or d < near[1]):
+                    near = (v, d)
         if near is not None:
             vid, d = near
             _t, ex, ey, eyaw = ego

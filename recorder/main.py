@@ -68,6 +68,8 @@ from runtime.run_config import RunConfig
 _CAN_RECORD_HEAD = re.compile(rb'\{\s*"frame_id"\s*:\s*(\d{1,9})\s*,\s*"data_hex"\s*:\s*"((?:[0-9a-fA-F]{2}){0,8})"')
 _CAN_DATA_HEX = re.compile(r"(?:[0-9a-fA-F]{2}){0,8}")
 
+_CANDUMP_IDS_MAX = 4096   # frame ids whose candump text is kept (a bus has a few dozen)
+
 log = logging.getLogger("recorder")
 
 CHUNK_BYTES = 4 * 1024 * 1024
@@ -121,13 +123,14 @@ class McapRecorder:
             "publish_time": "simulated time, ns since the run's start"})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._seq: Counter = Counter()
-        self.per_topic: Counter = Counter()
+        self.per_topic: Counter = Counter()   # also each topic's next sequence number
         self.per_source: Counter = Counter()
         self.bad_batches = 0
         self.candump_unreadable = 0   # /can/ records without a frame id and data: in run.mcap, not in can.log
         self._can_channel = can_channel
         self._candump = open(run_dir / "can.log", "w", encoding="ascii")
+        self._candump_ids: dict[bytes, str] = {}   # a valid frame id as the record spells it: "vcan0 201#"
+        self._candump_t: tuple[int | None, str] = (None, "")   # the last line's t_ns and its "(sec.usec) "
         self.records_written = 0
         self.records_in = 0
         self.queue_peak_batches = 0   # the deepest the receive queue got (set by the loop)
@@ -164,9 +167,13 @@ class McapRecorder:
         return ch
 
     def _write(self, topic: str, t_ns: int, data: bytes) -> None:
-        self._add_message(self._channel(topic), self.wall_t0_ns + t_ns, data, t_ns, self._seq[topic])
-        self._seq[topic] += 1
-        self.per_topic[topic] += 1
+        ch = self._channels.get(topic)
+        if ch is None:
+            ch = self._channel(topic)
+        # a message's sequence number is the count of its topic's messages before it
+        n = self.per_topic[topic]
+        self._add_message(ch, self.wall_t0_ns + t_ns, data, t_ns, n)
+        self.per_topic[topic] = n + 1
         self.records_written += 1
 
     def _unconvertible(self, topic: str, exc: Exception) -> None:
@@ -222,7 +229,9 @@ class McapRecorder:
         if tick > self._merge_latest.get(source, -1):
             self._merge_latest[source] = tick
         self._merge_max = max(self._merge_max, tick)
-        safe = min(self._merge_latest.get(n, -1) for n in self._merge_rank)
+        # the tick every process has passed (-1 while one has sent nothing; only they are in _merge_latest)
+        latest = self._merge_latest
+        safe = min(latest.values()) if len(latest) == len(self._merge_rank) else -1
         heap = self._merge_heap
         while heap and (heap[0][0] <= safe or self._merge_max - heap[0][0] > self.MERGE_WINDOW_TICKS):
             if heap[0][0] > safe:
@@ -235,23 +244,26 @@ class McapRecorder:
 
     def _write_batch(self, records: list) -> None:
         fox = self._fox
+        write, candump = self._write, self._candump_frame
+        # only the topics the converter reads go to it (the others make no Foxglove message)
+        in_full, converted = (fox.CARRIED_IN_FULL, fox.CONVERTED) if fox is not None else ((), ())
         for topic, t_ns, data in records:
             # a record its Foxglove message carries in full (a LiDAR scan) is written once, as that
             # message; one that cannot be converted is written as it came, so nothing is lost
-            if fox is None or topic not in fox.CARRIED_IN_FULL:
-                self._write(topic, t_ns, data)
+            if topic not in in_full:
+                write(topic, t_ns, data)
             if topic.startswith("/can/"):
-                self._candump_frame(t_ns, data)
-            if fox is not None:
+                candump(t_ns, data)
+            if topic in converted:
                 try:
                     derived = fox.convert(topic, t_ns, data)
                 except Exception as exc:  # noqa: BLE001 - whatever a bad record makes the converter raise
                     self._unconvertible(topic, exc)
-                    if topic in fox.CARRIED_IN_FULL:
-                        self._write(topic, t_ns, data)
+                    if topic in in_full:
+                        write(topic, t_ns, data)
                     continue
                 for ftopic, ft_ns, fdata in derived:
-                    self._write(ftopic, ft_ns, fdata)
+                    write(ftopic, ft_ns, fdata)
         if fox is not None:
             self._derive(fox.flush, "/world/actors")
 
@@ -271,6 +283,15 @@ class McapRecorder:
         wall-clock start plus the simulated time, in whole microseconds from integers (exact).
         A record without a readable frame id and data is counted (the summary says so), not logged."""
         head = _CAN_RECORD_HEAD.match(data)
+        if head is not None:
+            # the usual record: its line's id part made once per id, its time once per tick
+            ident = self._candump_ids.get(head[1])
+            if ident is not None:
+                if t_ns != self._candump_t[0]:
+                    sec, usec = divmod((self.wall_t0_ns + t_ns) // 1000, 1_000_000)
+                    self._candump_t = (t_ns, f"({sec}.{usec:06d}) ")
+                self._candump.write(f"{self._candump_t[1]}{ident}{head[2].decode('ascii').upper()} R\n")
+                return
         try:
             if head is not None:
                 frame_id, data_hex = int(head[1]), head[2].decode("ascii")
@@ -286,6 +307,8 @@ class McapRecorder:
             if self.candump_unreadable == 1:
                 log.warning("a CAN record not in can.log (counted from now on): %s: %.80r", exc, data)
             return
+        if head is not None and len(self._candump_ids) < _CANDUMP_IDS_MAX:
+            self._candump_ids[head[1]] = f"{self._can_channel} {frame_id:03X}#"
         sec, usec = divmod((self.wall_t0_ns + t_ns) // 1000, 1_000_000)
         self._candump.write(f"({sec}.{usec:06d}) {self._can_channel} {frame_id:03X}#{data_hex.upper()} R\n")
 

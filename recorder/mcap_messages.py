@@ -13,8 +13,10 @@ mcap 1.6.0's private attributes (the version ``pyproject.toml`` pins, as
 from __future__ import annotations
 
 import struct
+from itertools import chain
 
 import mcap
+from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import Writer
 
@@ -22,6 +24,20 @@ _MESSAGE_OPCODE = 0x05
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode, record length, channel, sequence, log, publish
 _MESSAGE_FIELDS_BYTES = 2 + 4 + 8 + 8
 _PINNED_MCAP = "1.6.0"
+_INDEX_HEAD = struct.Struct("<BQHI")       # opcode, record length, channel, length of the entries
+
+
+class _PackedMessageIndex(MessageIndex):
+    """A chunk's message index for one channel, written with one ``struct.pack`` for all its
+    entries: mcap's ``MessageIndex.write`` makes two ``write8`` calls per message (a sixth of the
+    recorder's cost at each chunk close). The same bytes: the record head, then (log time, offset)
+    pairs as little-endian u64, in the order they were added."""
+
+    def write(self, stream) -> None:
+        n = len(self.records)
+        stream.write(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + 16 * n, self.channel_id, 16 * n))
+        if n:
+            stream.write(struct.pack(f"<{2 * n}Q", *chain.from_iterable(self.records)))
 
 
 class MessageAppender:
@@ -60,7 +76,7 @@ class MessageAppender:
         offset = buffer.tell()
         index = chunk.message_indices.get(channel_id)
         if index is None:
-            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = chunk.message_indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
         index.records.append((log_time, offset))
         chunk.num_messages += 1
         buffer.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIELDS_BYTES + len(data), channel_id,
