@@ -195,6 +195,11 @@ def main() -> int:
             print(f"this tree / baseline ({b} barrier): real-time factor {statistics.median(rtf[a]) / statistics.median(rtf[z]):.2f}x, "
                   f"start-up {statistics.median(startup[a]) / statistics.median(startup[z]):.2f}x, outside the run "
                   f"phase {statistics.median(outside[a]) / statistics.median(outside[z]):.2f}x")
+            # CPU time is what a loaded machine disturbs least: the trees' cost, whatever the wall clock did
+            if run_cpu[a] and run_cpu[z]:
+                cpu = [statistics.median(sum(r.values()) for r in run_cpu[v]) for v in (a, z)]
+                print(f"this tree / baseline ({b} barrier): CPU per frame in the run phase, all processes, "
+                      f"{cpu[0]:.2f} ms against {cpu[1]:.2f} ms: {cpu[0] / cpu[1]:.2f}x")
     if args.catalogue:
         walls: dict[str, list[float]] = {tree: [] for tree in trees}
         for r in range(args.catalogue):
