@@ -30,6 +30,9 @@ class CrosswalkGuard:
 
     def __init__(self, strips: Sequence[Footprint], ego_length_m: float = 4.8) -> None:
         self.strips = tuple(strips)
+        # each strip's corners as float pairs, once (the strips are the map's): ahead() runs each
+        # frame an occupied strip is checked, and numpy's corner array cost more than the test
+        self._corners_m = tuple(tuple((x, y) for x, y in f.corners().tolist()) for f in self.strips)
         self.ego_half_length_m = 0.5 * ego_length_m
         self.active_frames = 0  # frames with at least one guard object (for the ECU's report)
 
@@ -39,13 +42,17 @@ class CrosswalkGuard:
         return cls([Footprint.strip(c.start_m, c.end_m, c.width_m) for c in crosswalks], ego_length_m)
 
     def occupied(self, index: int, peds_xy: Sequence[tuple[float, float]]) -> bool:
-        return any(self.strips[index].contains(x, y) for x, y in peds_xy)
+        contains = self.strips[index].contains
+        for x, y in peds_xy:
+            if contains(x, y):
+                return True
+        return False
 
     def ahead(self, index: int, ego: EgoState) -> bool:
         """Whether the whole strip lies beyond the ego's front (along its heading)."""
         c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
-        corners = self.strips[index].corners()
-        near = min(c * (x - ego.x_m) + s * (y - ego.y_m) for x, y in corners)
+        ex, ey = ego.x_m, ego.y_m
+        near = min([c * (x - ex) + s * (y - ey) for x, y in self._corners_m[index]])
         return near > self.ego_half_length_m
 
     def objects(self, ego: EgoState, peds_xy: Sequence[tuple[float, float]]) -> list[TrackedObject]:

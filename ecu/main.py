@@ -83,6 +83,9 @@ class EcuProcess(RigProcess):
         self.current = Decision(self.route.speed_mps)
         self._routes: dict[float, Route] = {0.0: self.route}
         self.dbg_decision: dict = {}
+        # telemetry keys, per slot prefix: debug key -> prefixed key, each made once (a string
+        # made anew every frame is hashed anew at every insert; the debug keys are a fixed few)
+        self._tele_keys: dict[str, dict[str, str]] = {p: {} for p in ("decision_", "lat_", "lon_", "safety_")}
         self.last_steer_rad = 0.0
         self.objects: list[TrackedObject] = []
         self.objects_t_s = -math.inf
@@ -123,9 +126,11 @@ class EcuProcess(RigProcess):
         if self.vve is not None:
             return self.vve.ego(t_s)
         latest = self.can.latest
-        if not all(m in latest for m in STATE_MESSAGES):
+        try:  # the four STATE_MESSAGES, each looked up once (every frame)
+            dyn, mot = latest["VehicleDynamics"], latest["VehicleMotion"]
+            pos, head = latest["VehiclePosition"], latest["VehicleHeading"]
+        except KeyError:   # not every state message has arrived yet
             return None
-        dyn, mot, pos, head = (latest[m] for m in STATE_MESSAGES)
         vx, vy = dyn["LongitudinalSpeed"], mot["LateralSpeed"]
         return EgoState(t_s=t_s, x_m=pos["PosX"], y_m=pos["PosY"], yaw_rad=head["Yaw"],
                         speed_mps=math.copysign(math.hypot(vx, vy), vx), yaw_rate_radps=dyn["YawRate"],
@@ -203,9 +208,15 @@ class EcuProcess(RigProcess):
         if d.stop and d.stop_profile is not None:   # the desired braking profile, every frame it is followed
             tele.update({"stop_profile_speed_mps": target_mps, "stop_profile_accel_mps2": target_accel,
                          "stop_profile_distance_m": d.stop_profile.distance_m(ego.x_m, ego.y_m)})
+        tele_keys = self._tele_keys
         for prefix, dbg in (("decision_", self.dbg_decision), ("lat_", dbg_lat), ("lon_", dbg_lon),
                             ("safety_", dbg_safe)):
-            tele.update({prefix + k: v for k, v in dbg.items()})
+            keys = tele_keys[prefix]
+            for k, v in dbg.items():
+                key = keys.get(k)
+                if key is None:
+                    key = keys[k] = prefix + k
+                tele[key] = v
         self.record("/telemetry/ecu", t_ns, tele)
         return {"intervened": intervened}
 

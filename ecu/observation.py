@@ -43,8 +43,10 @@ def kinematics_observation(ego_xy: tuple[float, float], ego_v_xy: tuple[float, f
     obs[0] = (1.0, ego_x_feature, ey_road / scale_y_m, evx / scale_v_mps, evy / scale_v_mps)
     if len(obj_x):
         dxm, dym = obj_x - ego_xy[0], obj_y - ego_xy[1]
-        dist = np.hypot(dxm, dym)
-        order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= range_m][:n_rows - 1]
+        # in range (a NaN distance never is), nearest first, ties in list order: the stable argsort's
+        # order, on floats rather than numpy scalars one by one
+        dist = np.hypot(dxm, dym).tolist()
+        order = sorted([i for i, d in enumerate(dist) if d <= range_m], key=dist.__getitem__)[:n_rows - 1]
         if order:
             idx = np.asarray(order)
             dx = c * dxm[idx] + s * dym[idx]

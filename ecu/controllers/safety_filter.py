@@ -32,6 +32,7 @@ import functools
 import math
 import operator
 from dataclasses import dataclass
+from itertools import chain
 from typing import Any, Callable, ClassVar, Mapping, Self, Sequence
 
 import numpy as np
@@ -181,9 +182,10 @@ class QpSafetyFilter:
         are finite (else the caller falls back with ``STATUS_BAD_INPUT``)."""
         isfinite = math.isfinite
         object_fields = _fields_getter(self.OBJECT_INPUTS)
+        # the objects' fields as one chained stream: one all() instead of one per object
         return (all(map(isfinite, _fields_getter(self.EGO_INPUTS)(ego)))
                 and isfinite(nominal.accel_mps2) and isfinite(nominal.steer_rad)
-                and all(all(map(isfinite, object_fields(o))) for o in objects))
+                and all(map(isfinite, chain.from_iterable(map(object_fields, objects)))))
 
     def select_objects(self, ego: EgoState, objects: Sequence[TrackedObject]) -> list[TrackedObject]:
         """Objects predicted to ``ego.t_s``, within ``max_range_m``, nearest ``max_objects`` first."""
