@@ -316,7 +316,8 @@ class McapRecorder:
         """What the recorder tells the supervisor (the summary's ``recorder``)."""
         fox = Counter({t: n for t, n in self.per_topic.items() if t.startswith("/foxglove/")})
         return {"per_topic": dict(self.per_topic), "per_source": dict(self.per_source),
-                "bad_batches": self.bad_batches, "candump_unreadable": self.candump_unreadable, "wall_t0_ns": self.wall_t0_ns,
+                "bad_batches": self.bad_batches, "candump_unreadable": self.candump_unreadable,
+                "wall_t0_ns": self.wall_t0_ns,
                 "records_in": self.records_in, "records_written": self.records_written,
                 "queue_peak_batches": self.queue_peak_batches, "memory_trims": self.memory_trims,
                 "batches_merged_early": self.batches_merged_early,

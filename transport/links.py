@@ -262,7 +262,9 @@ class CanLinkEnd(LinkEnd):
         self._sent[name] = self._sent.get(name, 0) + 1
         # the frame as its receiver decodes it, straight to its JSON where the codec can
         form = self.codec.recorded_json(msg)
-        self._record(f"/can/{name}", t_ns, form if form is not None else self.codec.recorded_form(self.codec.decode(msg)))
+        if form is None:
+            form = self.codec.recorded_form(self.codec.decode(msg))
+        self._record(f"/can/{name}", t_ns, form)
 
     def poll(self, timeout: float) -> bool:
         msg = self.bus.recv(timeout)
