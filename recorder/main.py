@@ -283,34 +283,33 @@ class McapRecorder:
         wall-clock start plus the simulated time, in whole microseconds from integers (exact).
         A record without a readable frame id and data is counted (the summary says so), not logged."""
         head = _CAN_RECORD_HEAD.match(data)
+        # the usual record: its line's id part made once per id (and kept), its time once per tick
+        ident = None
         if head is not None:
-            # the usual record: its line's id part made once per id, its time once per tick
-            ident = self._candump_ids.get(head[1])
-            if ident is not None:
-                if t_ns != self._candump_t[0]:
-                    sec, usec = divmod((self.wall_t0_ns + t_ns) // 1000, 1_000_000)
-                    self._candump_t = (t_ns, f"({sec}.{usec:06d}) ")
-                self._candump.write(f"{self._candump_t[1]}{ident}{head[2].decode('ascii').upper()} R\n")
+            ident, data_hex = self._candump_ids.get(head[1]), head[2].decode("ascii")
+        if ident is None:
+            try:
+                if head is not None:
+                    frame_id = int(head[1])
+                else:
+                    frame = json.loads(data)
+                    frame_id, data_hex = int(frame["frame_id"]), frame["data_hex"]
+                    if not (isinstance(data_hex, str) and _CAN_DATA_HEX.fullmatch(data_hex)):
+                        raise ValueError(f"data_hex {data_hex!r} is not 0 to 8 bytes of hex")
+                if not 0 <= frame_id <= 0x1FFFFFFF:
+                    raise ValueError(f"frame_id {frame_id} is no CAN identifier")
+            except (ValueError, KeyError, TypeError, OverflowError) as exc:
+                self.candump_unreadable += 1
+                if self.candump_unreadable == 1:
+                    log.warning("a CAN record not in can.log (counted from now on): %s: %.80r", exc, data)
                 return
-        try:
-            if head is not None:
-                frame_id, data_hex = int(head[1]), head[2].decode("ascii")
-            else:
-                frame = json.loads(data)
-                frame_id, data_hex = int(frame["frame_id"]), frame["data_hex"]
-                if not (isinstance(data_hex, str) and _CAN_DATA_HEX.fullmatch(data_hex)):
-                    raise ValueError(f"data_hex {data_hex!r} is not 0 to 8 bytes of hex")
-            if not 0 <= frame_id <= 0x1FFFFFFF:
-                raise ValueError(f"frame_id {frame_id} is no CAN identifier")
-        except (ValueError, KeyError, TypeError, OverflowError) as exc:
-            self.candump_unreadable += 1
-            if self.candump_unreadable == 1:
-                log.warning("a CAN record not in can.log (counted from now on): %s: %.80r", exc, data)
-            return
-        if head is not None and len(self._candump_ids) < _CANDUMP_IDS_MAX:
-            self._candump_ids[head[1]] = f"{self._can_channel} {frame_id:03X}#"
-        sec, usec = divmod((self.wall_t0_ns + t_ns) // 1000, 1_000_000)
-        self._candump.write(f"({sec}.{usec:06d}) {self._can_channel} {frame_id:03X}#{data_hex.upper()} R\n")
+            ident = f"{self._can_channel} {frame_id:03X}#"
+            if head is not None and len(self._candump_ids) < _CANDUMP_IDS_MAX:
+                self._candump_ids[head[1]] = ident
+        if t_ns != self._candump_t[0]:
+            sec, usec = divmod((self.wall_t0_ns + t_ns) // 1000, 1_000_000)
+            self._candump_t = (t_ns, f"({sec}.{usec:06d}) ")
+        self._candump.write(f"{self._candump_t[1]}{ident}{data_hex.upper()} R\n")
 
     def report(self) -> dict:
         """What the recorder tells the supervisor (the summary's ``recorder``)."""

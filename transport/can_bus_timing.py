@@ -69,35 +69,21 @@ def _stuff_bit(state: int, bit: int) -> tuple[int, int]:
     return 2 * run_len + bit, 0
 
 
-def _stuff_byte_table() -> list[tuple[int, int]]:
+def _stuff_table(width: int) -> list[tuple[int, int]]:
+    """(next state, stuff bits added) after each ``width``-bit value, at ``state * 2**width + value``."""
     table = []
     for state in range(_STUFF_STATES):
-        for byte in range(256):
+        for value in range(1 << width):
             st, added = state, 0
-            for i in range(8):
-                st, a = _stuff_bit(st, (byte >> (7 - i)) & 1)
+            for i in range(width):
+                st, a = _stuff_bit(st, (value >> (width - 1 - i)) & 1)
                 added += a
             table.append((st, added))
     return table
 
 
-_STUFF_TABLE = _stuff_byte_table()
-
-
-# The 7-bit table for the CRC's last 7 bits (its first 8 go through the byte table).
-def _stuff_7bit_table() -> list[tuple[int, int]]:
-    table = []
-    for state in range(_STUFF_STATES):
-        for low in range(128):
-            st, added = state, 0
-            for i in range(7):
-                st, a = _stuff_bit(st, (low >> (6 - i)) & 1)
-                added += a
-            table.append((st, added))
-    return table
-
-
-_STUFF_TABLE_7 = _stuff_7bit_table()
+_STUFF_TABLE = _stuff_table(8)
+_STUFF_TABLE_7 = _stuff_table(7)   # the CRC's last 7 bits (its first 8 go through the byte table)
 
 # The arbitration and control fields are the same for every frame of an id and DLC: their CRC,
 # stuffing state, stuff bits and length are computed bit by bit once and kept (a bounded cache:

@@ -216,10 +216,8 @@ class VruMetrics:
             vex, vey = (ego.x_m - ego0.x_m) / dt, (ego.y_m - ego0.y_m) / dt
             vrx, vry = (vru.x_m - vru0.x_m) / dt, (vru.y_m - vru0.y_m) / dt
             # as time_to_collision_s checks them (a huge jump over a tiny dt can overflow)
-            if not (math.isfinite(vex) and math.isfinite(vey)):
-                raise ValueError(f"va_xy must be finite, got {(vex, vey)!r}")
-            if not (math.isfinite(vrx) and math.isfinite(vry)):
-                raise ValueError(f"vb_xy must be finite, got {(vrx, vry)!r}")
+            _check_velocity((vex, vey), "va_xy")
+            _check_velocity((vrx, vry), "vb_xy")
             tc = _collision_sweep_s(self._prev_terms, vex - vrx, vey - vry, dt)   # of ego0, vru0
             if math.isfinite(tc):
                 contact_t = min(t0 + tc, t_s)

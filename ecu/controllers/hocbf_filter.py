@@ -264,8 +264,12 @@ class HocbfSafetyFilter(QpSafetyFilter):
 
     def weights(self, speed_mps: float) -> np.ndarray:
         """Cost weights (2,) [W_a, W_w] at ``speed_mps``."""
+        return np.array([self.params.weight_accel, self._yaw_rate_weight(speed_mps)])
+
+    def _yaw_rate_weight(self, speed_mps: float) -> float:
+        """W_w = W_yaw + W_lat v^2 (v^2 w^2 is the lateral acceleration's square)."""
         p = self.params
-        return np.array([p.weight_accel, p.weight_yaw_rate + p.weight_lat_accel * speed_mps ** 2])
+        return p.weight_yaw_rate + p.weight_lat_accel * speed_mps ** 2
 
     def cost(self, speed_mps: float, u_nom: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """OSQP cost data in the scaled variable z = S u, S = diag(1, sqrt(W_w / W_a)).
@@ -279,8 +283,7 @@ class HocbfSafetyFilter(QpSafetyFilter):
 
     def _z_scale(self, speed_mps: float) -> np.ndarray:
         """diag(S) (2,) = [1, sqrt(W_w / W_a)] (the exact solver needs only this part of the cost)."""
-        p = self.params
-        return np.array([1.0, math.sqrt((p.weight_yaw_rate + p.weight_lat_accel * speed_mps ** 2) / p.weight_accel)])
+        return np.array([1.0, math.sqrt(self._yaw_rate_weight(speed_mps) / self.params.weight_accel)])
 
     def object_circles(self, objects: Sequence[TrackedObject]) -> tuple[np.ndarray, ...]:
         """Circle covers of ``objects`` (see :func:`object_circle_covers`)."""

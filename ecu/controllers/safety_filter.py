@@ -102,9 +102,15 @@ def circle_cover(length_m: float, width_m: float, n: int) -> tuple[np.ndarray, f
 
     ``length_m`` is the side the circles are spread along (it should be the longer one).
     """
+    offsets, radius_m = _circle_cover_m(length_m, width_m, n)
+    return np.array(offsets), radius_m
+
+
+def _circle_cover_m(length_m: float, width_m: float, n: int) -> tuple[list[float], float]:
+    """:func:`circle_cover` in floats (the same operations elementwise, so the same bits), for the
+    per-frame object covers, where numpy's per-call cost is most of the work."""
     seg = length_m / n
-    offsets = -0.5 * length_m + (np.arange(n) + 0.5) * seg
-    return offsets, math.hypot(0.5 * seg, 0.5 * width_m)
+    return [-0.5 * length_m + (k + 0.5) * seg for k in range(n)], math.hypot(0.5 * seg, 0.5 * width_m)
 
 
 def select_nearest_objects(ego: EgoState, objects: Sequence[TrackedObject], ego_length_m: float,
@@ -132,12 +138,9 @@ def object_circle_lists(objects: Sequence[TrackedObject], max_object_circles: in
         if short_m > long_m:
             long_m, short_m, axis_yaw = short_m, long_m, axis_yaw + 0.5 * math.pi
         n_o = min(max_object_circles, max(1, math.ceil(long_m / max(short_m, 1e-6) - 1e-9)))
-        # circle_cover(long_m, short_m, n_o) in floats: the same operations, without numpy's per-call cost
-        seg = long_m / n_o
-        r_o = math.hypot(0.5 * seg, 0.5 * short_m)
+        offsets, r_o = _circle_cover_m(long_m, short_m, n_o)
         cx, cy = math.cos(axis_yaw), math.sin(axis_yaw)
-        for k in range(n_o):
-            off = -0.5 * long_m + (k + 0.5) * seg
+        for off in offsets:
             centres += (o.x_m + off * cx, o.y_m + off * cy)
             vels += (o.vx_mps, o.vy_mps)
             radii.append(r_o)
